@@ -1,0 +1,699 @@
+"""Public entry points: ``track`` (offline), ``Tracker`` (online), ``track_batch``
+(many sequences under ``vmap``) and ``frame_log_likelihood``.
+
+Host-side validation happens here, before anything is traced; the compiled core lives
+in ``jaxneedle.filter``.  One compilation per (model, N, shapes): ``track`` scans in
+fixed-size chunks of frames, so sequences of different lengths reuse the executable.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxneedle import contract
+from jaxneedle import filter as pf
+from jaxneedle import initialise
+from jaxneedle.contract import Sequence, TrackResult
+from jaxneedle.motion import default_motion_std
+from jaxneedle.observations import presets
+from jaxneedle.observations.params import ObsParams, default_obs_params
+from jaxneedle.types import Frame, Scene
+
+#: Library defaults.
+DEFAULT_MOTION_STD = (1e-4, 1e-3)  # per frame: position (m), rotation (rad)
+DEFAULT_INIT_STD = (2e-3, 0.05)  # around a given init_pose: position (m), rotation (rad)
+DEFAULT_CHUNK = 64
+DTYPE = jnp.float32
+
+
+# --------------------------------------------------------------------------- conversion
+
+
+def scene_from_sequence(seq: Sequence, dtype=DTYPE) -> Scene:
+    """The device-side ``Scene`` of a (validated) sequence."""
+    return Scene(
+        intrinsics=jnp.asarray(seq.intrinsics, dtype),
+        extrinsics=jnp.asarray(seq.extrinsics, dtype),
+        image_size=jnp.asarray(seq.image_size, dtype),
+        radius_m=jnp.asarray(seq.needle_radius, dtype),
+        arc_rad=jnp.asarray(seq.needle_arc, dtype),
+    )
+
+
+def _images(seq: Sequence, needs_images: bool) -> np.ndarray:
+    t, c = seq.num_frames, seq.num_cameras
+    if not needs_images:
+        return np.zeros((t, c, 1, 1), np.float32)
+    if seq.detection_image is None:
+        raise ValueError(
+            "detection_image: the nccs model needs the sequence's detection images "
+            "(key detection_image, (T, C, H, W) uint8), got none"
+        )
+    return seq.detection_image.astype(np.float32) / 255.0
+
+
+def frames_from_sequence(seq: Sequence, needs_images: bool = False, dtype=DTYPE) -> Frame:
+    """All frames of a (validated) sequence as one stacked ``Frame`` (leading axis T)."""
+    actions = seq.actions if seq.actions is not None else np.zeros((seq.num_frames, 6))
+    return Frame(
+        tail_px=jnp.asarray(seq.tail, dtype),
+        tail_valid=jnp.asarray(seq.tail_valid),
+        tip_px=jnp.asarray(seq.tip, dtype),
+        tip_valid=jnp.asarray(seq.tip_valid),
+        body_px=jnp.asarray(seq.body, dtype),
+        body_valid=jnp.asarray(seq.body_valid),
+        action=jnp.asarray(actions, dtype),
+        image=jnp.asarray(_images(seq, needs_images), dtype),
+    )
+
+
+def frame_at(frames: Frame, t: int) -> Frame:
+    """Frame t of stacked frames."""
+    return jax.tree_util.tree_map(lambda a: a[t], frames)
+
+
+# --------------------------------------------------------------------------- options
+
+
+def _pair(name: str, value, default) -> tuple[float, float]:
+    if value is None:
+        value = default
+    try:
+        pos, rot = (float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}: expected (position_m, rotation_rad), got {value!r}") from None
+    if not (math.isfinite(pos) and math.isfinite(rot) and pos >= 0 and rot >= 0):
+        raise ValueError(f"{name}: expected two finite values >= 0, got {value!r}")
+    return pos, rot
+
+
+def _check_sigma(pixel_sigma, num_cameras: int) -> np.ndarray:
+    sigma = np.asarray(pixel_sigma, np.float64)
+    if sigma.ndim > 1 or (sigma.ndim == 1 and sigma.shape[0] != num_cameras):
+        raise ValueError(
+            f"pixel_sigma: expected a scalar or one value per camera ({num_cameras}), "
+            f"got shape {sigma.shape}"
+        )
+    if not np.all(np.isfinite(sigma)) or np.any(sigma <= 0):
+        raise ValueError(f"pixel_sigma: expected finite values > 0, got {pixel_sigma!r}")
+    return np.broadcast_to(sigma, (num_cameras,))
+
+
+def _check_int(name: str, value, minimum: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+        raise ValueError(f"{name}: expected an integer >= {minimum}, got {value!r}")
+    return int(value)
+
+
+class Options(NamedTuple):
+    config: pf.FilterConfig
+    params: pf.FilterParams
+    init_std: tuple[float, float]
+    seed: int
+
+
+def make_options(
+    num_cameras: int,
+    model: str | presets.ObservationModel = "2pt+em",
+    num_particles: int = 5000,
+    seed: int = 0,
+    pixel_sigma=1.0,
+    motion_std=None,
+    init_std=None,
+    resampling: str = "stratified",
+    ess_threshold: float = 0.5,
+    obs_params: ObsParams | None = None,
+) -> Options:
+    """Validate the user's options (host side) and build config and parameters."""
+    model = presets.get_model(model)
+    num_particles = _check_int("num_particles", num_particles, 1)
+    seed = _check_int("seed", seed, 0)
+    config = pf.FilterConfig(
+        model=model,
+        num_particles=num_particles,
+        resampling=resampling,
+        ess_threshold=float(ess_threshold),
+    )
+    pos, rot = _pair("motion_std", motion_std, DEFAULT_MOTION_STD)
+    sigma = _check_sigma(pixel_sigma, num_cameras)
+    if obs_params is None:
+        obs_params = default_obs_params(num_cameras, sigma, dtype=DTYPE)
+    params = pf.FilterParams(motion_std=default_motion_std(pos, rot, DTYPE), obs=obs_params)
+    return Options(config, params, _pair("init_std", init_std, DEFAULT_INIT_STD), seed)
+
+
+# --------------------------------------------------------------------------- initialisation
+
+
+def _first_initialisable_frame(seq: Sequence) -> int:
+    counts = (
+        seq.tail_valid.astype(int) + seq.tip_valid.astype(int) + seq.body_valid.sum(axis=2)
+    )  # (T, C)
+    usable = (counts >= 5) & seq.tail_valid
+    frames = np.flatnonzero(usable.any(axis=1))
+    if frames.size == 0:
+        raise ValueError(
+            "init_pose: the sequence has no init_pose and no frame in which a camera sees "
+            "the tail and at least 5 points (needed to initialise from the detections)"
+        )
+    return int(frames[0])
+
+
+def _transport_back(prior: pf.Prior, actions: np.ndarray, upto: int) -> pf.Prior:
+    """Move a prior from frame ``upto`` to before frame 0 by undoing actions[0..upto]."""
+    from jaxneedle.geometry import so3
+
+    db = jnp.asarray(actions[: upto + 1, :3].sum(axis=0), prior.means.dtype)
+    rot_back = jnp.eye(3, dtype=prior.means.dtype)
+    for t in range(upto + 1):  # R_upto = E_upto ... E_0 R_prior  =>  R_prior = E_0^T ... R_upto
+        rot_back = rot_back @ so3.exp(jnp.asarray(actions[t, 3:], prior.means.dtype)).T
+
+    def move(m):
+        return jnp.concatenate([m[:3] - db, so3.log(rot_back @ so3.exp(m[3:]))])
+
+    return prior._replace(means=jax.vmap(move)(prior.means))
+
+
+_prior_from_frame_jit = jax.jit(initialise.prior_from_frame)
+
+
+def initial_prior(seq: Sequence, scene: Scene, frames: Frame, opts: Options) -> pf.Prior:
+    """The prior: around ``init_pose`` if given, else from the first usable frame."""
+    pos_std, rot_std = opts.init_std
+    if seq.init_pose is not None:
+        std = jnp.asarray([pos_std] * 3 + [rot_std] * 3, DTYPE)
+        return pf.prior_from_pose(jnp.asarray(seq.init_pose, DTYPE), std)
+    t0 = _first_initialisable_frame(seq)
+    prior, ok = _prior_from_frame_jit(frame_at(frames, t0), scene, opts.params.obs.sigma_px)
+    if not bool(ok):
+        raise ValueError(
+            f"init_pose: could not reconstruct a needle pose from frame {t0}'s detections; "
+            "pass init_pose"
+        )
+    actions = seq.actions if seq.actions is not None else np.zeros((seq.num_frames, 6))
+    if t0 > 0 or np.any(actions[0] != 0):
+        prior = _transport_back(prior, actions, t0)
+    return prior
+
+
+# --------------------------------------------------------------------------- offline
+
+
+def _run_chunk_impl(state, frames, mask, scene, params, config):
+    return pf.run(state, frames, scene, params, config, mask)
+
+
+_run_chunk = jax.jit(_run_chunk_impl, static_argnames=("config",))
+
+
+def _pad_frames(frames: Frame, total: int) -> tuple[Frame, jnp.ndarray]:
+    t = frames.action.shape[0]
+    pad = total - t
+
+    def padded(a):
+        return jnp.concatenate([a, jnp.zeros((pad,) + a.shape[1:], a.dtype)], axis=0)
+
+    mask = jnp.arange(total) < t
+    return jax.tree_util.tree_map(padded, frames), mask
+
+
+def _load(sequence) -> Sequence:
+    if isinstance(sequence, (str, os.PathLike)):
+        return contract.load_sequence(sequence)
+    if not isinstance(sequence, Sequence):
+        raise ValueError(
+            f"sequence: expected a jaxneedle.Sequence or a path to a .npz, got "
+            f"{type(sequence).__name__}"
+        )
+    return contract.validate_sequence(sequence)
+
+
+def _result_from_infos(infos: pf.StepInfo, t: int, seconds: float, opts: Options) -> TrackResult:
+    def host(a):
+        return np.asarray(a)[:t]
+
+    return TrackResult(
+        pose=host(infos.pose).astype(np.float64),
+        pose_cov=host(infos.pose_cov).astype(np.float64),
+        ess=host(infos.ess).astype(np.float64),
+        log_evidence=host(infos.log_evidence).astype(np.float64),
+        mode_weight=host(infos.mode_weight).astype(np.float64),
+        resampled=host(infos.resampled).astype(bool),
+        status=host(infos.status).astype(np.int32),
+        seconds_per_frame=float(seconds),
+        model=opts.config.model.name,
+        num_particles=opts.config.num_particles,
+    )
+
+
+def track(
+    sequence: Sequence | str | os.PathLike,
+    model: str | presets.ObservationModel = "2pt+em",
+    num_particles: int = 5000,
+    seed: int = 0,
+    pixel_sigma=1.0,
+    motion_std=None,
+    init_std=None,
+    resampling: str = "stratified",
+    ess_threshold: float = 0.5,
+    obs_params: ObsParams | None = None,
+    chunk_size: int = DEFAULT_CHUNK,
+) -> TrackResult:
+    """Track the needle through a whole sequence (Algorithm 1, offline).
+
+    Args:
+      sequence: a ``Sequence`` or the path of a sequence ``.npz``.
+      model: a preset name (``jaxneedle.PRESETS``) or an ``ObservationModel``.
+      num_particles: N.
+      seed: PRNG seed (same seed, same machine: bit-identical results).
+      pixel_sigma: detection noise std (px), scalar or one per camera.
+      motion_std: (position_m, rotation_rad) per-frame motion noise std.
+      init_std: (position_m, rotation_rad) prior std around ``init_pose`` (ignored when
+        initialising from the detections, which uses the Laplace covariance).
+      resampling: "stratified" (the paper's) or "systematic".
+      ess_threshold: resample when ESS < ess_threshold * N.
+      obs_params: full observation parameters (overrides ``pixel_sigma``).
+      chunk_size: frames per compiled scan chunk.
+
+    Returns:
+      A ``TrackResult`` (the contract's result fields).
+
+    Raises:
+      ValueError: bad options or sequence (message names the field), before tracing.
+
+    Example:
+      >>> import jaxneedle
+      >>> sim = jaxneedle.simulator(scene="paper", num_frames=10, seed=0)
+      >>> result = jaxneedle.track(sim.sequence, num_particles=500)
+      >>> result.pose.shape
+      (10, 6)
+    """
+    seq = _load(sequence)
+    opts = make_options(
+        seq.num_cameras,
+        model,
+        num_particles,
+        seed,
+        pixel_sigma,
+        motion_std,
+        init_std,
+        resampling,
+        ess_threshold,
+        obs_params,
+    )
+    chunk_size = _check_int("chunk_size", chunk_size, 1)
+    scene = scene_from_sequence(seq)
+    frames = frames_from_sequence(seq, opts.config.model.needs_images)
+    prior = initial_prior(seq, scene, frames, opts)
+    key = jax.random.key(opts.seed)
+    state = pf.init(key, prior, opts.config)
+    t = seq.num_frames
+    n_chunks = -(-t // chunk_size)
+    frames_p, mask = _pad_frames(frames, n_chunks * chunk_size)
+    chunks = [
+        (
+            jax.tree_util.tree_map(
+                lambda a, i=i: a[i * chunk_size : (i + 1) * chunk_size], frames_p
+            ),
+            mask[i * chunk_size : (i + 1) * chunk_size],
+        )
+        for i in range(n_chunks)
+    ]
+    compiled = _compiled(state, chunks[0][0], chunks[0][1], scene, opts)
+    jax.block_until_ready(state)
+    start = time.perf_counter()
+    infos = []
+    for fr, m in chunks:
+        state, info = compiled(state, fr, m, scene, opts.params)
+        infos.append(info)
+    jax.block_until_ready(infos)
+    seconds = (time.perf_counter() - start) / t
+    infos = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs, axis=0), *infos)
+    return _result_from_infos(infos, t, seconds, opts)
+
+
+_COMPILED: dict = {}
+
+
+def _signature(tree) -> tuple:
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    return (treedef, tuple((np.shape(x), jnp.result_type(x)) for x in leaves))
+
+
+def _compiled(state, frames, mask, scene, opts: Options):
+    """Ahead-of-time compiled chunk runner, cached per (config, shapes, dtypes)."""
+    key = (opts.config, _signature((state, frames, mask, scene, opts.params)))
+    fn = _COMPILED.get(key)
+    if fn is None:
+        exe = _run_chunk.lower(state, frames, mask, scene, opts.params, opts.config).compile()
+
+        def fn(s, f, m, sc, p, _exe=exe):
+            return _exe(s, f, m, sc, p)
+
+        _COMPILED[key] = fn
+    return fn
+
+
+def compile_count() -> int:
+    """How many chunk executables ``track`` has compiled in this process."""
+    return len(_COMPILED)
+
+
+# --------------------------------------------------------------------------- batched
+
+
+def _pad_body(seq: Sequence, m: int) -> Sequence:
+    extra = m - seq.num_body
+    if extra == 0:
+        return seq
+    t, c = seq.num_frames, seq.num_cameras
+    return seq._replace(
+        body=np.concatenate([seq.body, np.zeros((t, c, extra, 2))], axis=2),
+        body_valid=np.concatenate([seq.body_valid, np.zeros((t, c, extra), bool)], axis=2),
+    )
+
+
+def _run_batch_impl(states, frames, masks, scenes, params, config):
+    return jax.vmap(lambda s, f, m, sc: pf.run(s, f, sc, params, config, m))(
+        states, frames, masks, scenes
+    )
+
+
+_run_batch = jax.jit(_run_batch_impl, static_argnames=("config",))
+
+
+def track_batch(
+    sequences,
+    model: str | presets.ObservationModel = "2pt+em",
+    num_particles: int = 5000,
+    seed: int = 0,
+    pixel_sigma=1.0,
+    motion_std=None,
+    init_std=None,
+    resampling: str = "stratified",
+    ess_threshold: float = 0.5,
+    obs_params: ObsParams | None = None,
+    chunk_size: int = DEFAULT_CHUNK,
+    devices=None,
+) -> list[TrackResult]:
+    """Track many sequences at once (``vmap`` over sequences), same options as ``track``.
+
+    Sequences may differ in length and number of body slots (padded and masked); they
+    must have the same number of cameras.  Sequence ``b`` uses seed ``seed + b``.
+    With several devices (``devices``, default all of ``jax.devices()``) the batch is
+    sharded over them (``jax.sharding``); results equal the single-device run.
+    ``seconds_per_frame`` is the batch wall time divided by the total number of frames.
+    """
+    seqs = [_load(s) for s in sequences]
+    if not seqs:
+        raise ValueError("sequences: expected at least one sequence, got none")
+    num_cams = {s.num_cameras for s in seqs}
+    if len(num_cams) != 1:
+        raise ValueError(f"sequences: expected the same number of cameras, got {sorted(num_cams)}")
+    opts = make_options(
+        seqs[0].num_cameras,
+        model,
+        num_particles,
+        seed,
+        pixel_sigma,
+        motion_std,
+        init_std,
+        resampling,
+        ess_threshold,
+        obs_params,
+    )
+    chunk_size = _check_int("chunk_size", chunk_size, 1)
+    m = max(s.num_body for s in seqs)
+    seqs = [_pad_body(s, m) for s in seqs]
+    needs_images = opts.config.model.needs_images
+    if (
+        needs_images
+        and len({s.detection_image.shape[2:] for s in seqs if s.detection_image is not None}) > 1
+    ):
+        raise ValueError("detection_image: expected the same image size in every sequence")
+    t_max = max(s.num_frames for s in seqs)
+    total = -(-t_max // chunk_size) * chunk_size
+    scenes, frames, masks, states = [], [], [], []
+    for b, seq in enumerate(seqs):
+        scene = scene_from_sequence(seq)
+        fr = frames_from_sequence(seq, needs_images)
+        prior = initial_prior(seq, scene, fr, opts)
+        states.append(pf.init(jax.random.key(opts.seed + b), prior, opts.config))
+        fr_p, mask = _pad_frames(fr, total)
+        scenes.append(scene)
+        frames.append(fr_p)
+        masks.append(mask)
+
+    def stack(xs):
+        return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *xs)
+
+    states, frames, masks, scenes = stack(states), stack(frames), stack(masks), stack(scenes)
+    from jaxneedle import sharding
+
+    states, frames, masks, scenes = sharding.shard_batch((states, frames, masks, scenes), devices)
+    jax.block_until_ready(states)
+    n_chunks = total // chunk_size
+    infos = []
+    start = None
+    for i in range(n_chunks):
+        sl = slice(i * chunk_size, (i + 1) * chunk_size)
+        fr = jax.tree_util.tree_map(lambda a: a[:, sl], frames)
+        states, info = _run_batch(states, fr, masks[:, sl], scenes, opts.params, opts.config)
+        if start is None:  # the first chunk compiles; time from its end
+            jax.block_until_ready(info)
+            start = time.perf_counter()
+            first_frames = chunk_size
+        infos.append(info)
+    jax.block_until_ready(infos)
+    elapsed = time.perf_counter() - start
+    timed_chunks = n_chunks - 1
+    if timed_chunks == 0:  # one chunk only: run it again, compiled, to time it
+        fr = jax.tree_util.tree_map(lambda a: a[:, :chunk_size], frames)
+        start = time.perf_counter()
+        jax.block_until_ready(
+            _run_batch(states, fr, masks[:, :chunk_size], scenes, opts.params, opts.config)
+        )
+        elapsed = time.perf_counter() - start
+        timed_chunks = 1
+    del first_frames
+    real_frames = sum(s.num_frames for s in seqs)
+    seconds = elapsed / (timed_chunks * chunk_size) * total / max(real_frames, 1)
+    infos = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs, axis=1), *infos)
+    return [
+        _result_from_infos(
+            jax.tree_util.tree_map(lambda a, b=b: a[b], infos), s.num_frames, seconds, opts
+        )
+        for b, s in enumerate(seqs)
+    ]
+
+
+# --------------------------------------------------------------------------- online
+
+
+class Estimate(NamedTuple):
+    """What ``Tracker.update`` returns (NumPy, host side)."""
+
+    pose: np.ndarray  # (6,)
+    pose_cov: np.ndarray  # (6, 6)
+    ess: float
+    log_evidence: float
+    mode_weight: float
+    resampled: bool
+    status: int
+
+
+def _step_impl(state, frame, scene, params, config):
+    return pf.step(state, frame, scene, params, config)
+
+
+_step = jax.jit(_step_impl, static_argnames=("config",))
+
+
+class Tracker:
+    """Online tracker: one compiled ``step`` per frame, no retrace across frames.
+
+    Args:
+      scene: a ``Sequence`` (its cameras and needle are used; detections ignored) or a
+        dict with ``intrinsics``, ``extrinsics``, ``image_size``, ``needle_radius``,
+        ``needle_arc``.
+      num_body: body-point slots per camera per frame (M).
+      init_pose: prior mean; None to initialise from the first usable detections.
+      Other options as in ``track``.
+
+    Example:
+      >>> tracker = jaxneedle.Tracker(sim.sequence, num_particles=1000)
+      >>> est = tracker.update({"tail": ..., "tail_valid": ..., ...}, action=np.zeros(6))
+    """
+
+    def __init__(
+        self,
+        scene,
+        model: str | presets.ObservationModel = "2pt+em",
+        num_particles: int = 5000,
+        seed: int = 0,
+        pixel_sigma=1.0,
+        motion_std=None,
+        init_pose=None,
+        init_std=None,
+        num_body: int = 3,
+        resampling: str = "stratified",
+        ess_threshold: float = 0.5,
+        obs_params: ObsParams | None = None,
+    ):
+        self._template = _scene_template(scene, _check_int("num_body", num_body, 0), init_pose)
+        self._opts = make_options(
+            self._template.num_cameras,
+            model,
+            num_particles,
+            seed,
+            pixel_sigma,
+            motion_std,
+            init_std,
+            resampling,
+            ess_threshold,
+            obs_params,
+        )
+        if self._opts.config.model.needs_images:
+            raise ValueError("model: the online Tracker does not support nccs (needs images)")
+        self._scene = scene_from_sequence(self._template)
+        self._state: pf.FilterState | None = None
+        self._pending_action = np.zeros(6)
+        self.frames_seen = 0
+
+    @property
+    def state(self) -> pf.FilterState | None:
+        return self._state
+
+    def reset(self) -> None:
+        self._state = None
+        self._pending_action = np.zeros(6)
+        self.frames_seen = 0
+
+    def _frame(self, detections, action) -> tuple[Sequence, Frame]:
+        c, m = self._template.num_cameras, self._template.num_body
+        if not isinstance(detections, dict):
+            detections = detections._asdict() if hasattr(detections, "_asdict") else None
+        if detections is None:
+            raise ValueError(
+                "detections: expected a dict or NamedTuple with tail, tail_valid, "
+                "tip, tip_valid, body, body_valid"
+            )
+        get = detections.get
+        one = self._template._replace(
+            tail=np.asarray(get("tail", np.zeros((c, 2))), float)[None],
+            tail_valid=np.asarray(get("tail_valid", np.zeros(c, bool)))[None],
+            tip=np.asarray(get("tip", np.zeros((c, 2))), float)[None],
+            tip_valid=np.asarray(get("tip_valid", np.zeros(c, bool)))[None],
+            body=np.asarray(get("body", np.zeros((c, m, 2))), float)[None],
+            body_valid=np.asarray(get("body_valid", np.zeros((c, m), bool)))[None],
+            actions=None if action is None else np.asarray(action, float)[None],
+            gt_pose=None,
+        )
+        one = contract.validate_sequence(one)  # shapes, NaN -> invalid
+        return one, frame_at(frames_from_sequence(one), 0)
+
+    def update(self, detections, action=None) -> Estimate:
+        """Fuse one frame of detections (per-camera arrays, no T axis) and an action (6,).
+
+        Before the first usable frame (no init_pose: a camera must see the tail and >= 5
+        points) the action is accumulated and the returned estimate has status
+        ``STATUS_NO_DETECTIONS`` and an infinite covariance... (pose zeros).
+        """
+        one, frame = self._frame(detections, action)
+        if self._state is None:
+            try:
+                prior = initial_prior(one, self._scene, frames_from_sequence(one), self._opts)
+            except ValueError:
+                if action is not None:
+                    self._pending_action = self._pending_action + np.asarray(action, float)
+                self.frames_seen += 1
+                return Estimate(
+                    np.zeros(6),
+                    np.full((6, 6), np.inf),
+                    0.0,
+                    0.0,
+                    0.0,
+                    False,
+                    pf.STATUS_NO_DETECTIONS,
+                )
+            self._state = pf.init(jax.random.key(self._opts.seed), prior, self._opts.config)
+        self._state, info = _step(
+            self._state, frame, self._scene, self._opts.params, self._opts.config
+        )
+        self.frames_seen += 1
+        info = jax.device_get(info)
+        return Estimate(
+            pose=np.asarray(info.pose, np.float64),
+            pose_cov=np.asarray(info.pose_cov, np.float64),
+            ess=float(info.ess),
+            log_evidence=float(info.log_evidence),
+            mode_weight=float(info.mode_weight),
+            resampled=bool(info.resampled),
+            status=int(info.status),
+        )
+
+
+def _scene_template(scene, num_body: int, init_pose) -> Sequence:
+    if isinstance(scene, Sequence):
+        base = scene
+        c = base.num_cameras
+        get = base._asdict().get
+    elif isinstance(scene, dict):
+        get = scene.get
+        c = int(np.asarray(get("intrinsics")).shape[0]) if get("intrinsics") is not None else 0
+    else:
+        raise ValueError(f"scene: expected a Sequence or a dict, got {type(scene).__name__}")
+    tmpl = Sequence(
+        intrinsics=get("intrinsics"),
+        extrinsics=get("extrinsics"),
+        image_size=get("image_size"),
+        needle_radius=get("needle_radius"),
+        needle_arc=get("needle_arc"),
+        tail=np.zeros((1, c, 2)),
+        tail_valid=np.zeros((1, c), bool),
+        tip=np.zeros((1, c, 2)),
+        tip_valid=np.zeros((1, c), bool),
+        body=np.zeros((1, c, num_body, 2)),
+        body_valid=np.zeros((1, c, num_body), bool),
+        init_pose=None if init_pose is None else np.asarray(init_pose, float),
+    )
+    for key in ("intrinsics", "extrinsics", "image_size", "needle_radius", "needle_arc"):
+        if get(key) is None:
+            raise ValueError(f"{key}: required in the scene, got none")
+    return contract.validate_sequence(tmpl)
+
+
+# --------------------------------------------------------------------------- likelihood
+
+
+def frame_log_likelihood(
+    pose,
+    frame: Frame,
+    scene: Scene,
+    model: str | presets.ObservationModel = "2pt+em",
+    params: ObsParams | None = None,
+    pixel_sigma=1.0,
+):
+    """log p(o_t | pose) of one pose (6,) for one frame; differentiable (jax.grad) with
+    respect to the pose, the scene (radius, intrinsics, ...) and the parameters.
+
+    ``frame`` and ``scene`` are device-side NamedTuples (``frames_from_sequence`` /
+    ``frame_at`` / ``scene_from_sequence``).
+    """
+    from jaxneedle.geometry import so3
+
+    model = presets.get_model(model)
+    if params is None:
+        params = default_obs_params(
+            scene.intrinsics.shape[0], pixel_sigma, dtype=jnp.result_type(pose)
+        )
+    pose = jnp.asarray(pose)
+    feats = presets.prepare(model, frame, scene, params)
+    return presets.log_likelihood(model, pose[:3], so3.exp(pose[3:]), frame, feats, scene, params)

@@ -1,0 +1,535 @@
+"""The ``jaxneedle`` command line (``jaxneedle ...`` or ``python -m jaxneedle ...``).
+
+Each command imports the module it needs lazily, so a missing optional module only
+breaks that command, and ``jaxneedle --help`` stays fast.  Bad input (a missing or
+corrupt file, a contract violation, an unknown model name) ends in ONE line on
+stderr, ``jaxneedle: error: <message>``, and exit status 2; nothing is written then.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from jaxneedle import contract, metrics
+
+PROG = "jaxneedle"
+EXIT_OK = 0
+EXIT_USAGE = 2
+EXIT_INTERRUPTED = 130
+
+
+class _Formatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
+    """Keeps the epilog's example lines and shows defaults."""
+
+
+# --------------------------------------------------------------------------------------
+# Output helpers
+# --------------------------------------------------------------------------------------
+
+
+def _json_default(obj: Any) -> Any:
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, Path):
+        return str(obj)
+    if isinstance(obj, tuple | set):
+        return list(obj)
+    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+
+
+def _emit(args: argparse.Namespace, line: str, payload: dict[str, Any]) -> None:
+    """Prints the command's summary: one JSON object with ``--json``, else ``line``."""
+    if args.json:
+        print(json.dumps(payload, default=_json_default, allow_nan=True))
+    else:
+        print(line)
+
+
+def _one_line(message: str) -> str:
+    return " ".join(str(message).split())
+
+
+def _import(module: str, name: str, command: str) -> Callable[..., Any]:
+    """Imports ``module.name`` for ``command``; ImportError gets a clear message."""
+    import importlib
+
+    try:
+        mod = importlib.import_module(module)
+    except ImportError as exc:
+        raise ImportError(
+            f"the '{command}' command needs {module}, which cannot be imported ({exc})"
+        ) from exc
+    try:
+        return getattr(mod, name)
+    except AttributeError as exc:
+        raise ImportError(
+            f"the '{command}' command needs {module}.{name}, which is missing"
+        ) from exc
+
+
+# --------------------------------------------------------------------------------------
+# Commands
+# --------------------------------------------------------------------------------------
+
+
+def _cmd_track(args: argparse.Namespace) -> int:
+    out = contract.check_output_path(args.output)
+    seq = contract.load_sequence(args.sequence)
+    track = _import("jaxneedle.api", "track", "track")
+    kwargs: dict[str, Any] = {
+        "model": args.model,
+        "num_particles": args.particles,
+        "seed": args.seed,
+        "pixel_sigma": args.pixel_sigma,
+        "ess_threshold": args.ess_threshold,
+    }
+    if args.motion_std is not None:
+        kwargs["motion_std"] = tuple(args.motion_std)
+    if args.init_std is not None:
+        kwargs["init_std"] = tuple(args.init_std)
+    if args.resample is not None:
+        kwargs["resampling"] = args.resample
+    result = track(seq, **kwargs)
+    contract.save_result(out, result)
+
+    frames = int(np.shape(result.pose)[0])
+    ms_per_frame = float(result.seconds_per_frame) * 1e3
+    mean_ess = float(np.mean(result.ess))
+    payload: dict[str, Any] = {
+        "command": "track",
+        "output": str(out),
+        "model": result.model,
+        "num_particles": int(result.num_particles),
+        "frames": frames,
+        "ms_per_frame": ms_per_frame,
+        "mean_ess": mean_ess,
+    }
+    line = (
+        f"track: {frames} frames, {ms_per_frame:.3f} ms/frame, "
+        f"mean ESS {mean_ess:.1f}/{int(result.num_particles)}"
+    )
+    if seq.gt_pose is not None:
+        errors = metrics.pose_errors(np.asarray(result.pose), seq.gt_pose)
+        pos_mm = float(np.mean(errors["position_mm"]))
+        rot_deg = float(np.mean(errors["rotation_deg"]))
+        payload["position_error_mm"] = pos_mm
+        payload["rotation_error_deg"] = rot_deg
+        line += f", mean error {pos_mm:.3f} mm / {rot_deg:.3f} deg"
+    line += f" -> {out}"
+    _emit(args, line, payload)
+    return EXIT_OK
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    seq = contract.load_sequence(args.sequence)
+    result = contract.load_result(args.result)
+    if seq.gt_pose is None:
+        raise ValueError(f"gt_pose: {args.sequence} has no ground truth, cannot evaluate")
+    if result.pose.shape[0] != seq.gt_pose.shape[0]:
+        raise ValueError(
+            f"pose: the result has {result.pose.shape[0]} frames, "
+            f"the sequence {seq.gt_pose.shape[0]}"
+        )
+    stats = metrics.summary(metrics.pose_errors(result.pose, seq.gt_pose), skip=args.skip)
+    pos, rot = stats["position_mm"], stats["rotation_deg"]
+    lines = [
+        f"evaluate: {pos['frames']} frames (skipped {args.skip}), model {result.model}",
+        "position error (mm):  "
+        f"mean {pos['mean']:.4f}  median {pos['median']:.4f}  rmse {pos['rmse']:.4f}  "
+        f"final {pos['final']:.4f}",
+        "rotation error (deg): "
+        f"mean {rot['mean']:.4f}  median {rot['median']:.4f}  rmse {rot['rmse']:.4f}  "
+        f"final {rot['final']:.4f}",
+    ]
+    payload = {
+        "command": "evaluate",
+        "frames": pos["frames"],
+        "skip": args.skip,
+        "model": result.model,
+        "position_mm": pos,
+        "rotation_deg": rot,
+    }
+    _emit(args, "\n".join(lines), payload)
+    return EXIT_OK
+
+
+def _sequence_payload(command: str, out: Path, seq: contract.Sequence) -> tuple[str, dict]:
+    payload = {
+        "command": command,
+        "output": str(out),
+        "frames": seq.num_frames,
+        "cameras": seq.num_cameras,
+        "body_slots": seq.num_body,
+        "has_gt_pose": seq.gt_pose is not None,
+    }
+    line = (
+        f"{command}: wrote {out} ({seq.num_frames} frames, {seq.num_cameras} cameras, "
+        f"{seq.num_body} body slots)"
+    )
+    return line, payload
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    out = contract.check_output_path(args.output)
+    simulate = _import("jaxneedle.simulator", "simulate", "simulate")
+    kwargs: dict[str, Any] = {
+        "scene": args.scene,
+        "motion": args.motion,
+        "num_frames": args.frames,
+        "sigma_px": args.sigma,
+        "seed": args.seed,
+        "render": args.render,
+    }
+    optional = {
+        "radius_m": args.radius_m,
+        "arc_rad": args.arc_rad,
+        "outlier_rate": args.outliers,
+        "drop_rate": args.drop,
+    }
+    kwargs.update({k: v for k, v in optional.items() if v is not None})
+    sim = simulate(**kwargs)
+    seq = sim.sequence
+    contract.save_sequence(out, seq)
+    line, payload = _sequence_payload("simulate", out, contract.validate_sequence(seq))
+    _emit(args, line, payload)
+    return EXIT_OK
+
+
+def _cmd_from_dlc(args: argparse.Namespace) -> int:
+    out = contract.check_output_path(args.output)
+    sequence_from_dlc = _import("jaxneedle.dlc", "sequence_from_dlc", "from-dlc")
+    seq = sequence_from_dlc(
+        camera_files=list(args.camera),
+        calibration=args.calibration,
+        radius_m=args.radius_m,
+        arc_rad=args.arc_rad,
+        actions=args.actions,
+        likelihood_threshold=args.likelihood_threshold,
+        tail=args.tail,
+        tip=args.tip,
+        body=args.body,
+    )
+    contract.save_sequence(out, seq)
+    line, payload = _sequence_payload("from-dlc", out, contract.validate_sequence(seq))
+    _emit(args, line, payload)
+    return EXIT_OK
+
+
+def _summary_output(args: argparse.Namespace, command: str, out: Path, summary: Any) -> None:
+    if isinstance(summary, dict):
+        payload = {"command": command, "out_dir": str(out), **summary}
+        line = str(summary.get("summary_line", f"{command}: results in {out}"))
+    else:
+        payload = {"command": command, "out_dir": str(out)}
+        line = f"{command}: results in {out}"
+    _emit(args, line, payload)
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    run_demo = _import("jaxneedle.demo", "run_demo", "demo")
+    out = Path(args.out)
+    summary = run_demo(out, quick=args.quick, progress=not args.quiet)
+    _summary_output(args, "demo", out, summary)
+    return EXIT_OK
+
+
+def _cmd_reproduce(args: argparse.Namespace) -> int:
+    reproduce = _import("jaxneedle.experiments", "reproduce", "reproduce")
+    out = Path(args.out)
+    summary = reproduce(out, quick=args.quick, progress=not args.quiet)
+    _summary_output(args, "reproduce", out, summary)
+    return EXIT_OK
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    run_suite = _import("jaxneedle.bench", "run_suite", "bench")
+    out = Path(args.out)
+    summary = run_suite(out, quick=args.quick)
+    _summary_output(args, "bench", out, summary)
+    return EXIT_OK
+
+
+# --------------------------------------------------------------------------------------
+# Parser
+# --------------------------------------------------------------------------------------
+
+
+def _add_common(parser: argparse.ArgumentParser, *, top: bool) -> None:
+    """``--quiet``, ``--json``, ``--debug``: accepted before and after the command."""
+    default = (lambda value: value) if top else (lambda value: argparse.SUPPRESS)
+    parser.add_argument(
+        "--quiet",
+        action="store_true",
+        default=default(False),
+        help="no progress bars or informational messages (the summary is still printed)",
+    )
+    parser.add_argument(
+        "--json",
+        action="store_true",
+        default=default(False),
+        help="print the summary as one JSON object instead of a human-readable line",
+    )
+    parser.add_argument(
+        "--debug",
+        action="store_true",
+        default=default(False),
+        help="show the full traceback instead of a one-line error message",
+    )
+
+
+def _nonneg_int(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text}")
+    return value
+
+
+def _pos_int(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text}")
+    return value
+
+
+def _probability(text: str) -> float:
+    value = float(text)
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"expected a probability in [0, 1], got {text}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argparse parser of the ``jaxneedle`` command (one subparser per command)."""
+    parser = argparse.ArgumentParser(
+        prog=PROG,
+        description=(
+            "Track the 6D pose of a circular suture needle from keypoint detections "
+            "with a JAX particle filter."
+        ),
+        epilog=(
+            "examples:\n"
+            "  jaxneedle demo\n"
+            "  jaxneedle simulate -o seq.npz --scene paper --motion moving\n"
+            "  jaxneedle track seq.npz -o out.npz --model 2pt+em --particles 5000\n"
+            "  jaxneedle evaluate seq.npz out.npz\n"
+            "run 'jaxneedle COMMAND --help' for a command's options"
+        ),
+        formatter_class=_Formatter,
+    )
+    _add_common(parser, top=True)
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    def add(name: str, func: Callable[[argparse.Namespace], int], help_: str, example: str):
+        p = sub.add_parser(
+            name,
+            help=help_,
+            description=help_,
+            epilog=f"example:\n  {example}",
+            formatter_class=_Formatter,
+        )
+        _add_common(p, top=False)
+        p.set_defaults(func=func)
+        return p
+
+    p = add(
+        "track",
+        _cmd_track,
+        "run the particle filter on a sequence file and write a result file",
+        "jaxneedle track seq.npz -o out.npz --model 2pt+em --particles 5000 --seed 0",
+    )
+    p.add_argument("sequence", metavar="SEQ.npz", help="sequence file (see README)")
+    p.add_argument("-o", "--output", metavar="OUT.npz", required=True, help="result file")
+    p.add_argument("--model", default="2pt+em", help="observation model preset")
+    p.add_argument("--particles", type=_pos_int, default=5000, help="number of particles")
+    p.add_argument("--seed", type=int, default=0, help="random seed")
+    p.add_argument(
+        "--pixel-sigma", type=float, default=1.0, help="keypoint noise standard deviation (px)"
+    )
+    p.add_argument(
+        "--motion-std",
+        type=float,
+        nargs=2,
+        metavar=("POS_M", "ROT_RAD"),
+        default=None,
+        help="motion noise std per step: position (m), rotation (rad); library default if unset",
+    )
+    p.add_argument(
+        "--init-std",
+        type=float,
+        nargs=2,
+        metavar=("POS_M", "ROT_RAD"),
+        default=None,
+        help="initial prior std: position (m), rotation (rad); library default if unset",
+    )
+    p.add_argument(
+        "--resample",
+        choices=("stratified", "systematic"),
+        default=None,
+        help="resampling scheme; library default if unset",
+    )
+    p.add_argument(
+        "--ess-threshold",
+        type=float,
+        default=0.5,
+        help="resample when ESS < threshold * particles",
+    )
+
+    p = add(
+        "evaluate",
+        _cmd_evaluate,
+        "compare a result file with the sequence's ground truth (gt_pose)",
+        "jaxneedle evaluate seq.npz out.npz --skip 5",
+    )
+    p.add_argument("sequence", metavar="SEQ.npz", help="sequence file with gt_pose")
+    p.add_argument("result", metavar="OUT.npz", help="result file written by 'track'")
+    p.add_argument(
+        "--skip", type=_nonneg_int, default=0, help="leading frames left out of the statistics"
+    )
+
+    p = add(
+        "simulate",
+        _cmd_simulate,
+        "write a simulated sequence file (with ground truth)",
+        "jaxneedle simulate -o seq.npz --scene paper --motion moving --frames 60 --sigma 1.0",
+    )
+    p.add_argument("-o", "--output", metavar="SEQ.npz", required=True, help="sequence file")
+    p.add_argument("--scene", choices=("paper", "mono", "hd"), default="paper", help="camera rig")
+    p.add_argument("--motion", choices=("static", "moving"), default="static", help="trajectory")
+    p.add_argument("--frames", type=_pos_int, default=60, help="number of frames")
+    p.add_argument("--sigma", type=float, default=1.0, help="keypoint noise std (px)")
+    p.add_argument("--seed", type=int, default=0, help="random seed")
+    p.add_argument("--radius-m", type=float, default=None, help="needle radius (m)")
+    p.add_argument("--arc-rad", type=float, default=None, help="needle arc, tail to tip (rad)")
+    p.add_argument(
+        "--outliers", type=_probability, default=None, help="probability of an outlier keypoint"
+    )
+    p.add_argument(
+        "--drop", type=_probability, default=None, help="probability of a missed keypoint"
+    )
+    p.add_argument("--render", action="store_true", help="also render detection_image (for 'nccs')")
+
+    p = add(
+        "from-dlc",
+        _cmd_from_dlc,
+        "convert DeepLabCut keypoints (CSV or HDF5, one file per camera) to a sequence file",
+        "jaxneedle from-dlc --camera left.h5 --camera right.h5 --calibration calib.npz "
+        "--radius-m 0.012 --arc-rad 2.356 -o seq.npz",
+    )
+    p.add_argument(
+        "--camera",
+        metavar="CSV_OR_H5",
+        action="append",
+        required=True,
+        help="DeepLabCut output of one camera (repeat, in calibration order)",
+    )
+    p.add_argument("--calibration", metavar="CALIB", required=True, help="camera calibration")
+    p.add_argument("--radius-m", type=float, required=True, help="needle radius (m)")
+    p.add_argument("--arc-rad", type=float, required=True, help="needle arc, tail to tip (rad)")
+    p.add_argument("--actions", metavar="CSV", default=None, help="robot actions per frame")
+    p.add_argument(
+        "--likelihood-threshold",
+        type=_probability,
+        default=0.6,
+        help="keypoints with a lower DeepLabCut likelihood are marked invalid",
+    )
+    p.add_argument("--tail", metavar="NAME", default="tail", help="tail body-part name")
+    p.add_argument("--tip", metavar="NAME", default="tip", help="tip body-part name")
+    p.add_argument(
+        "--body",
+        metavar="NAME",
+        nargs="+",
+        action="extend",
+        default=None,
+        help="body-part names of points on the arc",
+    )
+    p.add_argument("-o", "--output", metavar="SEQ.npz", required=True, help="sequence file")
+
+    p = add(
+        "demo",
+        _cmd_demo,
+        "simulate, track and evaluate a short sequence; write plots and a summary",
+        "jaxneedle demo --out demo_out --quick",
+    )
+    p.add_argument("--out", metavar="DIR", default="demo_out", help="output directory")
+    p.add_argument("--quick", action="store_true", help="smaller, faster run")
+
+    p = add(
+        "reproduce",
+        _cmd_reproduce,
+        "run the paper's experiments and write tables and figures",
+        "jaxneedle reproduce --out results --quick",
+    )
+    p.add_argument("--out", metavar="DIR", default="results", help="output directory")
+    p.add_argument("--quick", action="store_true", help="fewer runs and frames")
+
+    p = add(
+        "bench",
+        _cmd_bench,
+        "time the filter (ms/frame) for several models and particle counts",
+        "jaxneedle bench --quick --out results/bench",
+    )
+    p.add_argument("--out", metavar="DIR", default="results/bench", help="output directory")
+    p.add_argument("--quick", action="store_true", help="fewer configurations")
+    return parser
+
+
+#: The command names, in the order of ``jaxneedle --help``.
+COMMANDS: tuple[str, ...] = (
+    "track",
+    "evaluate",
+    "simulate",
+    "from-dlc",
+    "demo",
+    "reproduce",
+    "bench",
+)
+
+
+def _fail(message: str, code: int = EXIT_USAGE) -> int:
+    print(f"{PROG}: error: {_one_line(message)}", file=sys.stderr)
+    return code
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Runs the ``jaxneedle`` command line.
+
+    Args:
+      argv: arguments without the program name; ``None`` means ``sys.argv[1:]``.
+
+    Returns:
+      The exit status: 0 on success, 2 on bad input (one line on stderr), 130 when
+      interrupted.  argparse usage errors and ``--help`` raise ``SystemExit`` (2 / 0).
+
+    Example:
+      >>> main(["evaluate", "seq.npz", "out.npz"])  # doctest: +SKIP
+      0
+    """
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args))
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except (ValueError, FileNotFoundError, OSError, KeyError, ImportError) as exc:
+        if args.debug:
+            raise
+        if isinstance(exc, KeyError) and exc.args:
+            message = f"missing key {exc.args[0]!r}"
+        elif isinstance(exc, OSError) and exc.filename is not None and exc.strerror:
+            message = f"{exc.filename}: {exc.strerror}"
+        else:
+            message = str(exc) or type(exc).__name__
+        return _fail(message)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,730 @@
+"""The sequence / result file contract (host side, NumPy).
+
+A *sequence* is what a detector produces (and the simulator writes); a *result* is
+what the tracker writes.  Both are ``.npz`` files readable with
+``allow_pickle=False``.  See README.md, section "The sequence contract".
+
+Public functions:
+
+- `validate_sequence`: checks every field of a `Sequence` and returns a normalised
+  copy (float64 arrays, bool masks, int64 image sizes, Python floats); pixels that
+  are NaN or infinite become invalid (mask False, value 0.0).
+- `load_sequence` / `save_sequence`: read / write a sequence ``.npz`` file.
+- `validate_result`, `load_result` / `save_result`: the same for a `TrackResult`.
+
+All writes are atomic (temporary file in the target directory, ``fsync``,
+``os.replace``): a failed or interrupted write never leaves a partial file behind.
+Every contract violation raises `ContractError` (a `ValueError`) whose message
+starts with the offending key, or with ``path`` for problems with the file itself.
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+
+
+class Sequence(NamedTuple):
+    """A needle-tracking sequence: cameras, needle, detections (NumPy, host side).
+
+    C cameras, T frames, M body-point slots.  Pixels in OpenCV's convention.
+    """
+
+    intrinsics: np.ndarray  # (C, 3, 3) float64, pinhole K per camera
+    extrinsics: np.ndarray  # (C, 4, 4) float64, x_cam = T @ x_ref
+    image_size: np.ndarray  # (C, 2) int64, (width, height) px
+    needle_radius: float  # metres, > 0
+    needle_arc: float  # radians from tail to tip, in (0, 2 pi)
+    tail: np.ndarray  # (T, C, 2) float64 px
+    tail_valid: np.ndarray  # (T, C) bool
+    tip: np.ndarray  # (T, C, 2) float64 px
+    tip_valid: np.ndarray  # (T, C) bool
+    body: np.ndarray  # (T, C, M, 2) float64 px, place on the arc unknown
+    body_valid: np.ndarray  # (T, C, M) bool
+    actions: np.ndarray | None = None  # (T, 6) [db (m), dq (axis-angle rad)]
+    init_pose: np.ndarray | None = None  # (6,) prior mean for frame 0
+    gt_pose: np.ndarray | None = None  # (T, 6) ground truth
+    detection_image: np.ndarray | None = None  # (T, C, H, W) uint8, for `nccs`
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.tail.shape[0])
+
+    @property
+    def num_cameras(self) -> int:
+        return int(self.intrinsics.shape[0])
+
+    @property
+    def num_body(self) -> int:
+        return int(self.body.shape[2])
+
+
+class TrackResult(NamedTuple):
+    """What `jaxneedle.track` returns and `save_result` writes."""
+
+    pose: np.ndarray  # (T, 6) [b (m), q (axis-angle rad)]
+    pose_cov: np.ndarray  # (T, 6, 6) [position (m), left rotation perturbation (rad)]
+    ess: np.ndarray  # (T,) effective sample size after the update
+    log_evidence: np.ndarray  # (T,) log p(o_t | o_{1:t-1})
+    mode_weight: np.ndarray  # (T,) posterior weight of the reported mode
+    resampled: np.ndarray  # (T,) bool
+    status: np.ndarray  # (T,) int32 bit flags, see jaxneedle.filter.STATUS_*
+    seconds_per_frame: float  # measured after compilation
+    model: str
+    num_particles: int
+
+
+# --------------------------------------------------------------------------------------
+# Contract constants and the error type
+# --------------------------------------------------------------------------------------
+
+#: Keys a sequence file must contain.
+REQUIRED_SEQUENCE_KEYS: tuple[str, ...] = (
+    "intrinsics",
+    "extrinsics",
+    "image_size",
+    "needle_radius",
+    "needle_arc",
+    "tail",
+    "tail_valid",
+    "tip",
+    "tip_valid",
+    "body",
+    "body_valid",
+)
+#: Keys a sequence file may contain; an absent key means ``None``.
+OPTIONAL_SEQUENCE_KEYS: tuple[str, ...] = ("actions", "init_pose", "gt_pose", "detection_image")
+#: Keys of a result file (all required).
+RESULT_KEYS: tuple[str, ...] = TrackResult._fields
+
+_ROTATION_TOL = 1e-6  # orthonormality / determinant tolerance of extrinsic rotations
+_ROW_TOL = 1e-9  # tolerance of the constant rows [0, 0, 1] of K and [0, 0, 0, 1] of T
+
+
+class ContractError(ValueError):
+    """A sequence or result violates the file contract.
+
+    The message starts with the name of the offending key (or ``path`` for problems
+    with the file itself), e.g. ``"intrinsics: expected shape (C, 3, 3), got (2, 3)"``.
+    """
+
+
+# --------------------------------------------------------------------------------------
+# Field-level helpers
+# --------------------------------------------------------------------------------------
+
+
+def _shape_str(shape: tuple[Any, ...]) -> str:
+    inner = ", ".join(str(s) for s in shape)
+    return f"({inner},)" if len(shape) == 1 else f"({inner})"
+
+
+def _as_array(name: str, value: Any) -> np.ndarray:
+    """Converts ``value`` to an ndarray, refusing missing, object and non-numeric data."""
+    if value is None:
+        raise ContractError(f"{name}: missing required key")
+    try:
+        arr = np.asarray(value)
+    except Exception as exc:  # ragged nested lists and the like
+        raise ContractError(f"{name}: cannot convert to an array ({exc})") from exc
+    if arr.dtype.kind == "O":
+        raise ContractError(f"{name}: expected a numeric array, got an object (pickled) array")
+    if arr.dtype.kind not in "biuf":
+        raise ContractError(f"{name}: expected a numeric array, got dtype {arr.dtype}")
+    return arr
+
+
+def _float_array(name: str, value: Any) -> np.ndarray:
+    """A float64 C-contiguous copy; integer input is accepted, bool is not."""
+    arr = _as_array(name, value)
+    if arr.dtype.kind == "b":
+        raise ContractError(f"{name}: expected a float array, got dtype bool")
+    return np.array(arr, dtype=np.float64, order="C", copy=True)
+
+
+def _bool_array(name: str, value: Any) -> np.ndarray:
+    """A bool copy; integer 0/1 input is accepted, float is not."""
+    arr = _as_array(name, value)
+    if arr.dtype.kind in "iu":
+        if not np.all((arr == 0) | (arr == 1)):
+            raise ContractError(f"{name}: expected a bool array, got integers other than 0/1")
+    elif arr.dtype.kind != "b":
+        raise ContractError(f"{name}: expected a bool array, got dtype {arr.dtype}")
+    return np.array(arr, dtype=bool, order="C", copy=True)
+
+
+def _int_array(name: str, value: Any) -> np.ndarray:
+    """An int64 copy; floats are accepted only when they hold exact integers."""
+    arr = _as_array(name, value)
+    if arr.dtype.kind == "b":
+        raise ContractError(f"{name}: expected an integer array, got dtype bool")
+    if arr.dtype.kind == "f":
+        if not np.all(np.isfinite(arr)) or not np.all(arr == np.round(arr)):
+            raise ContractError(f"{name}: expected integers, got non-integral floats")
+        if arr.size and np.max(np.abs(arr)) > 2.0**53:
+            raise ContractError(f"{name}: integer values out of range")
+    elif arr.dtype.kind == "u" and arr.size and int(np.max(arr)) > np.iinfo(np.int64).max:
+        raise ContractError(f"{name}: integer values out of range")
+    return np.array(arr, dtype=np.int64, order="C", copy=True)
+
+
+def _scalar(name: str, value: Any) -> float:
+    """A finite Python float from a number or a 0-d array."""
+    arr = _as_array(name, value)
+    if arr.shape != ():
+        raise ContractError(f"{name}: expected a scalar (shape ()), got {_shape_str(arr.shape)}")
+    if arr.dtype.kind == "b":
+        raise ContractError(f"{name}: expected a float, got dtype bool")
+    out = float(arr)
+    if not np.isfinite(out):
+        raise ContractError(f"{name}: expected a finite value, got {out}")
+    return out
+
+
+def _match_shape(
+    name: str, arr: np.ndarray, pattern: tuple[str | int, ...], dims: dict[str, int]
+) -> None:
+    """Checks ``arr.shape`` against a symbolic pattern, binding new symbols into ``dims``."""
+    ok = arr.ndim == len(pattern)
+    bound: dict[str, int] = {}
+    if ok:
+        for sym, size in zip(pattern, arr.shape, strict=True):
+            if isinstance(sym, int):
+                ok = ok and size == sym
+            elif sym in dims:
+                ok = ok and size == dims[sym]
+            elif sym in bound:
+                ok = ok and size == bound[sym]
+            else:
+                bound[sym] = int(size)
+    if not ok:
+        known = ", ".join(f"{s}={dims[s]}" for s in pattern if isinstance(s, str) and s in dims)
+        given = f" with {known}" if known else ""
+        raise ContractError(
+            f"{name}: expected shape {_shape_str(pattern)}{given}, got {_shape_str(arr.shape)}"
+        )
+    dims.update(bound)
+
+
+def _check_finite(name: str, arr: np.ndarray) -> None:
+    finite = np.isfinite(arr)
+    if not np.all(finite):
+        where = tuple(int(i) for i in np.argwhere(~finite)[0])
+        raise ContractError(f"{name}: expected finite values, got {arr[where]} at index {where}")
+
+
+def _pixels(
+    name: str, value: Any, pattern: tuple[str | int, ...], dims: dict[str, int]
+) -> np.ndarray:
+    px = _float_array(name, value)
+    _match_shape(name, px, pattern, dims)
+    return px
+
+
+def _mask(
+    name: str, value: Any, pattern: tuple[str | int, ...], dims: dict[str, int]
+) -> np.ndarray:
+    mask = _bool_array(name, value)
+    _match_shape(name, mask, pattern, dims)
+    return mask
+
+
+def _invalidate_nonfinite(px: np.ndarray, mask: np.ndarray) -> None:
+    """In place: a pixel with any non-finite coordinate becomes invalid and (0, 0)."""
+    bad = ~np.all(np.isfinite(px), axis=-1)
+    if np.any(bad):
+        mask[bad] = False
+        px[bad] = 0.0
+
+
+def _check_intrinsics(K: np.ndarray) -> None:
+    for c in range(K.shape[0]):
+        if not np.allclose(K[c, 2], [0.0, 0.0, 1.0], rtol=0.0, atol=_ROW_TOL):
+            raise ContractError(
+                f"intrinsics: camera {c}: expected last row [0, 0, 1], got {K[c, 2].tolist()}"
+            )
+        if abs(K[c, 1, 0]) > _ROW_TOL:
+            raise ContractError(
+                f"intrinsics: camera {c}: expected K[1, 0] == 0 (upper triangular), "
+                f"got {K[c, 1, 0]}"
+            )
+        fx, fy = K[c, 0, 0], K[c, 1, 1]
+        if not (fx > 0.0 and fy > 0.0):
+            raise ContractError(
+                f"intrinsics: camera {c}: expected positive focal lengths, got fx={fx}, fy={fy}"
+            )
+
+
+def _check_extrinsics(T: np.ndarray) -> None:
+    eye = np.eye(3)
+    for c in range(T.shape[0]):
+        if not np.allclose(T[c, 3], [0.0, 0.0, 0.0, 1.0], rtol=0.0, atol=_ROW_TOL):
+            raise ContractError(
+                f"extrinsics: camera {c}: expected last row [0, 0, 0, 1], got {T[c, 3].tolist()}"
+            )
+        R = T[c, :3, :3]
+        ortho_err = float(np.max(np.abs(R.T @ R - eye)))
+        if ortho_err > _ROTATION_TOL:
+            raise ContractError(
+                f"extrinsics: camera {c}: rotation part is not orthonormal "
+                f"(max |R^T R - I| = {ortho_err:.3g} > {_ROTATION_TOL:g})"
+            )
+        det = float(np.linalg.det(R))
+        if abs(det - 1.0) > _ROTATION_TOL:
+            raise ContractError(
+                f"extrinsics: camera {c}: rotation part must have det +1 (a rigid transform), "
+                f"got det = {det:.6g}"
+            )
+
+
+# --------------------------------------------------------------------------------------
+# Sequences
+# --------------------------------------------------------------------------------------
+
+
+def validate_sequence(seq: Sequence) -> Sequence:
+    """Validates every field of a sequence and returns a normalised copy.
+
+    The copy holds float64 arrays, bool masks, an int64 ``image_size`` and Python
+    floats for ``needle_radius`` / ``needle_arc``; optional fields stay ``None`` when
+    absent (missing ``actions`` mean zero motion, see README.md).  A pixel with a NaN
+    or infinite coordinate counts as not detected: its mask entry becomes False and
+    its value ``(0.0, 0.0)``, so no NaN reaches the filter.  The input is not modified.
+
+    Args:
+      seq: the sequence to check (a `Sequence`; array-likes are accepted per field).
+
+    Returns:
+      The normalised, validated copy.
+
+    Raises:
+      ContractError: (a `ValueError`) naming the first offending key, e.g.
+        ``"extrinsics: camera 1: rotation part must have det +1 ..."``.
+
+    Example:
+      >>> seq = validate_sequence(seq)  # doctest: +SKIP
+      >>> seq.tail.dtype, seq.tail_valid.dtype
+      (dtype('float64'), dtype('bool'))
+    """
+    if not isinstance(seq, Sequence):
+        raise ContractError(f"sequence: expected a jaxneedle.contract.Sequence, got {type(seq)}")
+    dims: dict[str, int] = {}
+
+    intrinsics = _float_array("intrinsics", seq.intrinsics)
+    _match_shape("intrinsics", intrinsics, ("C", 3, 3), dims)
+    if dims["C"] < 1:
+        raise ContractError("intrinsics: expected at least one camera (C >= 1), got C=0")
+    _check_finite("intrinsics", intrinsics)
+    _check_intrinsics(intrinsics)
+
+    extrinsics = _float_array("extrinsics", seq.extrinsics)
+    _match_shape("extrinsics", extrinsics, ("C", 4, 4), dims)
+    _check_finite("extrinsics", extrinsics)
+    _check_extrinsics(extrinsics)
+
+    image_size = _int_array("image_size", seq.image_size)
+    _match_shape("image_size", image_size, ("C", 2), dims)
+    if not np.all(image_size > 0):
+        raise ContractError(
+            f"image_size: expected positive (width, height), got {image_size.tolist()}"
+        )
+
+    needle_radius = _scalar("needle_radius", seq.needle_radius)
+    if not needle_radius > 0.0:
+        raise ContractError(f"needle_radius: expected > 0 (metres), got {needle_radius}")
+    needle_arc = _scalar("needle_arc", seq.needle_arc)
+    if not 0.0 < needle_arc < 2.0 * np.pi:
+        raise ContractError(f"needle_arc: expected a value in (0, 2 pi) radians, got {needle_arc}")
+
+    tail = _pixels("tail", seq.tail, ("T", "C", 2), dims)
+    if dims["T"] < 1:
+        raise ContractError("tail: expected at least one frame (T >= 1), got T=0")
+    tail_valid = _mask("tail_valid", seq.tail_valid, ("T", "C"), dims)
+    tip = _pixels("tip", seq.tip, ("T", "C", 2), dims)
+    tip_valid = _mask("tip_valid", seq.tip_valid, ("T", "C"), dims)
+    body = _pixels("body", seq.body, ("T", "C", "M", 2), dims)
+    body_valid = _mask("body_valid", seq.body_valid, ("T", "C", "M"), dims)
+    _invalidate_nonfinite(tail, tail_valid)
+    _invalidate_nonfinite(tip, tip_valid)
+    _invalidate_nonfinite(body, body_valid)
+
+    optional: dict[str, np.ndarray | None] = {}
+    for name, pattern in (("actions", ("T", 6)), ("init_pose", (6,)), ("gt_pose", ("T", 6))):
+        value = getattr(seq, name)
+        if value is None:
+            optional[name] = None
+            continue
+        arr = _float_array(name, value)
+        _match_shape(name, arr, pattern, dims)
+        _check_finite(name, arr)
+        optional[name] = arr
+
+    detection_image = None
+    if seq.detection_image is not None:
+        img = _as_array("detection_image", seq.detection_image)
+        if img.dtype != np.uint8:
+            raise ContractError(f"detection_image: expected dtype uint8, got {img.dtype}")
+        _match_shape("detection_image", img, ("T", "C", "H", "W"), dims)
+        wh = np.array([dims["W"], dims["H"]], dtype=np.int64)
+        for c in range(dims["C"]):
+            if not np.array_equal(image_size[c], wh):
+                raise ContractError(
+                    f"detection_image: camera {c}: image is {dims['W']}x{dims['H']} (W x H) but "
+                    f"image_size is {image_size[c, 0]}x{image_size[c, 1]}"
+                )
+        detection_image = np.array(img, dtype=np.uint8, order="C", copy=True)
+
+    return Sequence(
+        intrinsics=intrinsics,
+        extrinsics=extrinsics,
+        image_size=image_size,
+        needle_radius=needle_radius,
+        needle_arc=needle_arc,
+        tail=tail,
+        tail_valid=tail_valid,
+        tip=tip,
+        tip_valid=tip_valid,
+        body=body,
+        body_valid=body_valid,
+        actions=optional["actions"],
+        init_pose=optional["init_pose"],
+        gt_pose=optional["gt_pose"],
+        detection_image=detection_image,
+    )
+
+
+def sequence_from_arrays(arrays: Mapping[str, Any]) -> Sequence:
+    """Builds and validates a `Sequence` from a key -> array mapping (e.g. an npz file).
+
+    Unknown keys are ignored; missing optional keys become ``None``.
+
+    Raises:
+      ContractError: a required key is missing or any field is invalid.
+    """
+    for key in REQUIRED_SEQUENCE_KEYS:
+        if key not in arrays:
+            raise ContractError(f"{key}: missing required key")
+    fields = {key: arrays.get(key) for key in Sequence._fields}
+    return validate_sequence(Sequence(**fields))
+
+
+def load_sequence(path: str | os.PathLike[str]) -> Sequence:
+    """Reads and validates a sequence ``.npz`` file (never unpickles anything).
+
+    Keys not in the contract are ignored without error, so producers may store extra
+    arrays (e.g. their own metadata) next to the contract keys.
+
+    Args:
+      path: the ``.npz`` file.
+
+    Returns:
+      The validated, normalised sequence (see `validate_sequence`).
+
+    Raises:
+      ContractError: ``"path: ..."`` when the file is missing, not an ``.npz`` archive
+        or corrupt; ``"<key>: ..."`` when a member is an object (pickled) array,
+        unreadable, missing or invalid.
+    """
+    return sequence_from_arrays(_read_npz(path, Sequence._fields))
+
+
+def sequence_to_arrays(seq: Sequence) -> dict[str, np.ndarray]:
+    """The arrays `save_sequence` writes: validated, ``None`` optionals omitted."""
+    seq = validate_sequence(seq)
+    arrays: dict[str, np.ndarray] = {}
+    for key, value in zip(Sequence._fields, seq, strict=True):
+        if value is None:
+            continue
+        if key in ("needle_radius", "needle_arc"):
+            value = np.array(value, dtype=np.float64)
+        arrays[key] = value
+    return arrays
+
+
+def save_sequence(path: str | os.PathLike[str], seq: Sequence) -> Path:
+    """Validates a sequence and writes it atomically to an ``.npz`` file.
+
+    Optional fields that are ``None`` are omitted.  The file is written exactly at
+    ``path`` (which must end in ``.npz``), with ``np.savez_compressed``.
+
+    Args:
+      path: target file name ending in ``.npz``; its directory must exist.
+      seq: the sequence.
+
+    Returns:
+      The path written.
+
+    Raises:
+      ContractError: the sequence is invalid or ``path`` is unusable (nothing is
+        written then).
+    """
+    arrays = sequence_to_arrays(seq)
+    return _atomic_savez(path, arrays, compressed=True)
+
+
+# --------------------------------------------------------------------------------------
+# Results
+# --------------------------------------------------------------------------------------
+
+
+def validate_result(result: TrackResult) -> TrackResult:
+    """Checks the shapes and types of a `TrackResult` and returns a normalised copy.
+
+    The copy holds float64 ``pose``, ``pose_cov``, ``ess``, ``log_evidence`` and
+    ``mode_weight`` (the conversion from float32 is exact), a bool ``resampled``, an
+    int32 ``status``, and Python ``float`` / ``str`` / ``int`` scalars.  Values are not
+    required to be finite (a failed frame may carry NaN).
+
+    Raises:
+      ContractError: naming the offending field.
+    """
+    if not isinstance(result, TrackResult):
+        raise ContractError(
+            f"result: expected a jaxneedle.contract.TrackResult, got {type(result)}"
+        )
+    dims: dict[str, int] = {}
+    pose = _float_array("pose", result.pose)
+    _match_shape("pose", pose, ("T", 6), dims)
+    if dims["T"] < 1:
+        raise ContractError("pose: expected at least one frame (T >= 1), got T=0")
+    pose_cov = _float_array("pose_cov", result.pose_cov)
+    _match_shape("pose_cov", pose_cov, ("T", 6, 6), dims)
+    per_frame: dict[str, np.ndarray] = {}
+    for name in ("ess", "log_evidence", "mode_weight"):
+        arr = _float_array(name, getattr(result, name))
+        _match_shape(name, arr, ("T",), dims)
+        per_frame[name] = arr
+    resampled = _mask("resampled", result.resampled, ("T",), dims)
+    status = _int_array("status", result.status)
+    _match_shape("status", status, ("T",), dims)
+    info32 = np.iinfo(np.int32)
+    if status.size and (status.min() < info32.min or status.max() > info32.max):
+        raise ContractError("status: values do not fit in int32")
+    seconds = _as_array("seconds_per_frame", result.seconds_per_frame)
+    if seconds.shape != () or seconds.dtype.kind not in "iuf":
+        raise ContractError(
+            f"seconds_per_frame: expected a float scalar, got dtype {seconds.dtype} "
+            f"shape {_shape_str(seconds.shape)}"
+        )
+    seconds_per_frame = float(seconds)
+    if np.isinf(seconds_per_frame) or seconds_per_frame < 0.0:
+        raise ContractError(
+            f"seconds_per_frame: expected a non-negative number (or NaN), got {seconds_per_frame}"
+        )
+    model = result.model
+    if isinstance(model, np.ndarray) and model.shape == () and model.dtype.kind == "U":
+        model = str(model)
+    if not isinstance(model, str) or not model:
+        raise ContractError(f"model: expected a non-empty string, got {model!r}")
+    num_particles = result.num_particles
+    if isinstance(num_particles, np.ndarray) and num_particles.shape == ():
+        num_particles = num_particles.item()
+    if isinstance(num_particles, bool | np.bool_) or not isinstance(
+        num_particles, int | np.integer
+    ):
+        raise ContractError(f"num_particles: expected an integer, got {num_particles!r}")
+    if num_particles < 1:
+        raise ContractError(f"num_particles: expected >= 1, got {num_particles}")
+    return TrackResult(
+        pose=pose,
+        pose_cov=pose_cov,
+        ess=per_frame["ess"],
+        log_evidence=per_frame["log_evidence"],
+        mode_weight=per_frame["mode_weight"],
+        resampled=resampled,
+        status=status.astype(np.int32),
+        seconds_per_frame=seconds_per_frame,
+        model=model,
+        num_particles=int(num_particles),
+    )
+
+
+def save_result(path: str | os.PathLike[str], result: TrackResult) -> Path:
+    """Validates a `TrackResult` and writes it atomically to an ``.npz`` file.
+
+    ``model`` is stored as a 0-d unicode array (not an object array), the scalars as
+    0-d float64 / int64 arrays, so the file loads with ``allow_pickle=False``.
+    `load_result` returns exactly (bitwise) the arrays of ``validate_result(result)``.
+
+    Args:
+      path: target file name ending in ``.npz``; its directory must exist.
+      result: the tracker's output.
+
+    Returns:
+      The path written.
+
+    Raises:
+      ContractError: the result is invalid or ``path`` is unusable.
+    """
+    r = validate_result(result)
+    arrays = {
+        "pose": r.pose,
+        "pose_cov": r.pose_cov,
+        "ess": r.ess,
+        "log_evidence": r.log_evidence,
+        "mode_weight": r.mode_weight,
+        "resampled": r.resampled,
+        "status": r.status,
+        "seconds_per_frame": np.array(r.seconds_per_frame, dtype=np.float64),
+        "model": np.array(r.model, dtype=np.str_),
+        "num_particles": np.array(r.num_particles, dtype=np.int64),
+    }
+    return _atomic_savez(path, arrays)
+
+
+def load_result(path: str | os.PathLike[str]) -> TrackResult:
+    """Reads and validates a result ``.npz`` file written by `save_result`.
+
+    Raises:
+      ContractError: the file is missing, corrupt, lacks a key, or has a bad shape.
+    """
+    arrays = _read_npz(path, RESULT_KEYS)
+    for key in RESULT_KEYS:
+        if key not in arrays:
+            raise ContractError(f"{key}: missing required key")
+    model = arrays["model"]
+    if model.shape != () or model.dtype.kind != "U":
+        raise ContractError(
+            f"model: expected a 0-d unicode array, got dtype {model.dtype} "
+            f"shape {_shape_str(model.shape)}"
+        )
+    num_particles = arrays["num_particles"]
+    if num_particles.shape != () or num_particles.dtype.kind not in "iu":
+        raise ContractError(
+            f"num_particles: expected a 0-d integer array, got dtype {num_particles.dtype} "
+            f"shape {_shape_str(num_particles.shape)}"
+        )
+    fields = {key: arrays[key] for key in RESULT_KEYS}
+    fields["model"] = str(model)
+    fields["num_particles"] = int(num_particles)
+    return validate_result(TrackResult(**fields))
+
+
+# --------------------------------------------------------------------------------------
+# File I/O
+# --------------------------------------------------------------------------------------
+
+
+def check_output_path(path: str | os.PathLike[str]) -> Path:
+    """Checks that ``path`` can be a target of `save_sequence` / `save_result`.
+
+    Lets a command fail before any expensive work rather than after it.
+
+    Returns:
+      ``path`` as a `Path`.
+
+    Raises:
+      ContractError: ``"path: ..."`` if the name does not end in ``.npz``, is a
+        directory, or its directory does not exist.
+    """
+    target = Path(os.fspath(path))
+    if target.suffix != ".npz":
+        raise ContractError(f"path: expected a file name ending in .npz, got {str(target)!r}")
+    if target.is_dir():
+        raise ContractError(f"path: {str(target)!r} is a directory")
+    parent = target.parent
+    if not parent.is_dir():
+        raise ContractError(f"path: directory {str(parent)!r} does not exist")
+    return target
+
+
+def _atomic_savez(
+    path: str | os.PathLike[str], arrays: dict[str, np.ndarray], *, compressed: bool = False
+) -> Path:
+    """Writes ``arrays`` to ``path`` atomically; the one writer behind every save.
+
+    The data goes to a fresh temporary file in the target directory (created with
+    mode 0o666 minus the umask, like an ordinary file), is flushed and ``fsync``-ed,
+    then ``os.replace``-d onto ``path``; on any failure the temporary file is removed
+    and an existing ``path`` is left untouched.  Writing through a file object keeps
+    NumPy from appending a second ``.npz`` suffix.
+    """
+    target = check_output_path(path)
+    for key, value in arrays.items():
+        if not isinstance(value, np.ndarray) or value.dtype.kind == "O":
+            raise ContractError(f"{key}: refusing to write a non-array or object array")
+    tmp = target.parent / f".{target.name}.{secrets.token_hex(8)}.tmp"
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            if compressed:
+                np.savez_compressed(fh, **arrays)
+            else:
+                np.savez(fh, **arrays)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, target)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+    _fsync_directory(target.parent)
+    return target
+
+
+def _fsync_directory(directory: Path) -> None:
+    """Makes the rename durable where the platform allows it (best effort)."""
+    try:
+        dir_fd = os.open(directory, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(dir_fd)
+    except OSError:
+        pass
+    finally:
+        os.close(dir_fd)
+
+
+def _read_npz(path: str | os.PathLike[str], keys: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """Reads the members named in ``keys`` from an ``.npz`` file, without pickle.
+
+    Members not in ``keys`` are not read (they are ignored).
+    """
+    source = Path(os.fspath(path))
+    if not source.exists():
+        raise ContractError(f"path: no such file {str(source)!r}")
+    if source.is_dir():
+        raise ContractError(f"path: {str(source)!r} is a directory, expected an .npz file")
+    try:
+        archive = np.load(source, allow_pickle=False)
+    except ValueError as exc:
+        raise ContractError(
+            f"path: {str(source)!r} is not an .npz archive (or contains pickled data): {exc}"
+        ) from exc
+    except (OSError, EOFError) as exc:
+        raise ContractError(f"path: cannot read {str(source)!r}: {exc}") from exc
+    except Exception as exc:  # zipfile.BadZipFile and friends from a damaged archive
+        raise ContractError(
+            f"path: {str(source)!r} is corrupt ({type(exc).__name__}: {exc})"
+        ) from exc
+    if not isinstance(archive, np.lib.npyio.NpzFile):
+        raise ContractError(
+            f"path: {str(source)!r} holds a single .npy array, expected an .npz archive"
+        )
+    out: dict[str, np.ndarray] = {}
+    with archive:
+        present = set(archive.files)
+        for key in keys:
+            if key not in present:
+                continue
+            try:
+                out[key] = archive[key]
+            except ValueError as exc:
+                if "pickle" in str(exc).lower() or "object" in str(exc).lower():
+                    raise ContractError(
+                        f"{key}: object (pickled) arrays are not allowed in the contract"
+                    ) from exc
+                raise ContractError(f"{key}: cannot read array: {exc}") from exc
+            except Exception as exc:  # CRC errors, truncated members
+                raise ContractError(
+                    f"{key}: cannot read array ({type(exc).__name__}: {exc})"
+                ) from exc
+    return out

@@ -1,0 +1,1 @@
+"""Geometry: SO(3), pinhole cameras, conics, ellipse fits, circle pose."""

@@ -1,0 +1,231 @@
+"""Image conics of the needle circle, ellipse parameters, Sampson and arc distances.
+
+A conic is a symmetric (3, 3) matrix ``C`` with ``u^T C u = 0`` for homogeneous
+points ``u = (x, y, 1)``.  Written for one conic / one point; vmap at the call site.
+Formulas and pitfalls: ``shared/notes/geometry.md`` (adjugate form, robust scale).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax.numpy as jnp
+from jax import Array
+
+from jaxneedle.geometry import camera
+from jaxneedle.needle import needle_points
+
+
+class Ellipse(NamedTuple):
+    """An ellipse in pixels."""
+
+    center_px: Array  # (2,)
+    semi_axes_px: Array  # (2,) (major, minor)
+    angle_rad: Array  # () direction of the major axis from +x towards +y, [-pi/2, pi/2)
+
+
+def _eps(x: Array) -> float:
+    return float(jnp.finfo(x.dtype).eps)
+
+
+def _safe_sqrt(x: Array) -> Array:
+    """sqrt with a finite gradient at 0 (double where)."""
+    pos = x > 0.0
+    return jnp.where(pos, jnp.sqrt(jnp.where(pos, x, 1.0)), 0.0)
+
+
+def normalize_conic(conic: Array) -> Array:
+    """Scale a conic to unit Frobenius norm with ``C[0,0] + C[1,1] >= 0``.
+
+    Never divides by the constant term (which vanishes when the ellipse passes
+    through the image origin).
+    """
+    trace2 = conic[0, 0] + conic[1, 1]
+    sign = jnp.where(trace2 >= 0.0, 1.0, -1.0)
+    norm = jnp.sqrt(jnp.maximum(jnp.sum(conic * conic), _eps(conic) ** 2))
+    return conic * (sign / norm)
+
+
+def circle_conic_normalized(
+    rotation_cam_needle: Array, center_cam_m: Array, radius_m: Array
+) -> Array:
+    """Conic of the needle circle in normalised image coordinates (``K^-1 u``).
+
+    Uses the adjugate of ``M = [r1 r2 t]`` (rows ``r2 x t``, ``t x r1``, ``r3``), so no
+    inverse is formed and the result is safe to differentiate.
+    """
+    r1 = rotation_cam_needle[:, 0]
+    r2 = rotation_cam_needle[:, 1]
+    r3 = rotation_cam_needle[:, 2]
+    t = center_cam_m
+    row1 = jnp.cross(r2, t)
+    row2 = jnp.cross(t, r1)
+    conic = (
+        jnp.outer(row1, row1) + jnp.outer(row2, row2) - (radius_m * radius_m) * jnp.outer(r3, r3)
+    )
+    return normalize_conic(conic)
+
+
+def pixel_conic(conic_normalized: Array, intrinsics: Array) -> Array:
+    """Pixel conic ``K^-T C_n K^-1`` (normalised scale)."""
+    k_inv = camera.inverse_intrinsics(intrinsics)
+    return normalize_conic(k_inv.T @ conic_normalized @ k_inv)
+
+
+def circle_conic(
+    rotation_cam_needle: Array, center_cam_m: Array, radius_m: Array, intrinsics: Array
+) -> Array:
+    """Pixel conic of the needle circle seen by a camera with intrinsics K."""
+    return pixel_conic(
+        circle_conic_normalized(rotation_cam_needle, center_cam_m, radius_m), intrinsics
+    )
+
+
+def conic_to_ellipse(conic: Array) -> tuple[Ellipse, Array]:
+    """Centre, semi-axes and major-axis angle of a conic.
+
+    Returns:
+      (ellipse, is_ellipse): ``is_ellipse`` is False for hyperbolas, parabolas,
+      degenerate and imaginary conics; the ellipse fields are then finite but
+      meaningless.
+    """
+    c = normalize_conic(conic)
+    a, b, cc, d, e, f = c[0, 0], c[0, 1], c[1, 1], c[0, 2], c[1, 2], c[2, 2]
+    det2 = a * cc - b * b
+    ok_det = det2 > 1e3 * _eps(c) * (a * a + cc * cc + 2 * b * b)
+    det_safe = jnp.where(ok_det, det2, 1.0)
+    x0 = (b * e - cc * d) / det_safe
+    y0 = (b * d - a * e) / det_safe
+    f0 = d * x0 + e * y0 + f  # conic value at the centre
+    half_tr = 0.5 * (a + cc)
+    disc = _safe_sqrt((0.5 * (a - cc)) ** 2 + b * b)
+    lam_small = half_tr - disc
+    lam_big = half_tr + disc
+    valid = ok_det & (f0 < 0.0) & (lam_small > 0.0)
+    lam_small_safe = jnp.where(valid, lam_small, 1.0)
+    lam_big_safe = jnp.where(valid, lam_big, 1.0)
+    f0_safe = jnp.where(valid, f0, -1.0)
+    major = jnp.sqrt(-f0_safe / lam_small_safe)
+    minor = jnp.sqrt(-f0_safe / lam_big_safe)
+    # Robust major-axis angle (a + c > 0 after normalisation): atan2(-2b, c - a) / 2.
+    is_round = (jnp.abs(b) + jnp.abs(cc - a)) <= 10 * _eps(c)
+    num = jnp.where(is_round, 0.0, -2.0 * b)
+    den = jnp.where(is_round, 1.0, cc - a)
+    theta = 0.5 * jnp.arctan2(num, den)
+    theta = jnp.where(theta >= 0.5 * jnp.pi, theta - jnp.pi, theta)
+    ellipse = Ellipse(
+        center_px=jnp.stack([x0, y0]),
+        semi_axes_px=jnp.stack([major, minor]),
+        angle_rad=theta,
+    )
+    return ellipse, valid
+
+
+def ellipse_to_conic(ellipse: Ellipse) -> Array:
+    """Normalised conic of an ellipse given by centre, semi-axes and angle."""
+    cth, sth = jnp.cos(ellipse.angle_rad), jnp.sin(ellipse.angle_rad)
+    rot = jnp.array([[cth, -sth], [sth, cth]])
+    inv_sq = 1.0 / (ellipse.semi_axes_px**2)
+    a_mat = rot @ jnp.diag(inv_sq) @ rot.T
+    ctr = ellipse.center_px
+    top = jnp.concatenate([a_mat, (-a_mat @ ctr)[:, None]], axis=1)
+    bottom = jnp.concatenate([-(a_mat @ ctr), (ctr @ a_mat @ ctr - 1.0)[None]])
+    return normalize_conic(jnp.concatenate([top, bottom[None]], axis=0))
+
+
+def sampson_distance(conic: Array, px: Array) -> Array:
+    """Signed Sampson (first-order geometric) distance, in pixels, of a pixel to a conic.
+
+    ``f(u) / |grad f(u)|`` with ``f(u) = u^T C u``; equals the paper's EM residual
+    divided by its derived standard deviation, times sigma (scale-invariant).
+    """
+    u = jnp.concatenate([px, jnp.ones((1,), px.dtype)])
+    cu = conic @ u
+    f = u @ cu
+    grad = 2.0 * cu[:2]
+    g2 = jnp.sum(grad * grad)
+    g_safe = jnp.sqrt(jnp.maximum(g2, _eps(conic) ** 2))
+    return f / g_safe
+
+
+def sampson_distance_normalized(
+    conic_normalized: Array, point_normalized: Array, intrinsics: Array
+) -> Array:
+    """Sampson distance in PIXELS of a point given in normalised image coordinates.
+
+    Numerically preferable to :func:`sampson_distance` in float32 for HD images: the
+    quadratic terms stay O(1).  ``grad_px = A^T grad_m`` with ``A = d m / d u``.
+    """
+    m = jnp.concatenate([point_normalized, jnp.ones((1,), point_normalized.dtype)])
+    cm = conic_normalized @ m
+    f = m @ cm
+    gm = 2.0 * cm[:2]
+    fx, s, fy = intrinsics[0, 0], intrinsics[0, 1], intrinsics[1, 1]
+    # m_x = (u - cx - s m_y) / fx, m_y = (v - cy) / fy  =>  A = [[1/fx, -s/(fx fy)], [0, 1/fy]]
+    gu = gm[0] / fx
+    gv = -gm[0] * s / (fx * fy) + gm[1] / fy
+    g2 = gu * gu + gv * gv
+    g_safe = jnp.sqrt(jnp.maximum(g2, _eps(conic_normalized) ** 2))
+    return f / g_safe
+
+
+def arc_distance_px(
+    rotation_cam_needle: Array,
+    center_cam_m: Array,
+    radius_m: Array,
+    arc_rad: Array,
+    intrinsics: Array,
+    px: Array,
+    num_coarse: int = 9,
+    gauss_newton_steps: int = 2,
+) -> Array:
+    """Distance (px) from a pixel to the projected needle ARC (not the whole ellipse).
+
+    A coarse search over ``num_coarse`` projected arc samples picks the start angle,
+    then Gauss-Newton steps on the arc angle, clamped to ``[0, arc]``, refine it.  Works
+    edge-on too (no back-projection to the plane).  A detection beside the unseen part
+    of the ellipse is far from the arc and is not rewarded.
+
+    Args:
+      px: (2,) pixel, or (K, 2) pixels sharing the projection work.
+
+    Returns:
+      () or (K,) distances in pixels (>= 0).
+    """
+    single = px.ndim == 1
+    pts = px[None] if single else px
+    angles = jnp.linspace(0.0, 1.0, num_coarse) * arc_rad
+
+    def proj(phi):
+        p_needle = needle_points(radius_m, phi)
+        p_cam = p_needle @ rotation_cam_needle.T + center_cam_m
+        return camera.project(p_cam, intrinsics)[0]
+
+    samples = proj(angles)  # (S, 2)
+    d2 = jnp.sum((pts[:, None, :] - samples[None]) ** 2, axis=-1)  # (K, S)
+    phi = angles[jnp.argmin(d2, axis=1)]  # (K,)
+    step_scale = arc_rad / (num_coarse - 1)
+    for _ in range(gauss_newton_steps):
+        p_needle = needle_points(radius_m, phi)  # (K, 3)
+        dp_needle = jnp.stack(
+            [-radius_m * jnp.sin(phi), radius_m * jnp.cos(phi), jnp.zeros_like(phi)], axis=-1
+        )
+        p_cam = p_needle @ rotation_cam_needle.T + center_cam_m
+        dp_cam = dp_needle @ rotation_cam_needle.T
+        z = jnp.where(p_cam[:, 2] > camera.MIN_DEPTH_M, p_cam[:, 2], 1.0)
+        uv, _ = camera.project(p_cam, intrinsics)
+        # d(x/z)/dphi, d(y/z)/dphi
+        dx = (dp_cam[:, 0] * z - p_cam[:, 0] * dp_cam[:, 2]) / (z * z)
+        dy = (dp_cam[:, 1] * z - p_cam[:, 1] * dp_cam[:, 2]) / (z * z)
+        du = intrinsics[0, 0] * dx + intrinsics[0, 1] * dy
+        dv = intrinsics[1, 1] * dy
+        res = uv - pts
+        jtj = du * du + dv * dv
+        jtr = du * res[:, 0] + dv * res[:, 1]
+        delta = -jtr / jnp.maximum(jtj, _eps(jtj))
+        delta = jnp.clip(delta, -step_scale, step_scale)
+        phi = jnp.clip(phi + delta, 0.0, arc_rad)
+    final = proj(phi)
+    dist2 = jnp.sum((final - pts) ** 2, axis=-1)
+    dist = _safe_sqrt(dist2)
+    return dist[0] if single else dist

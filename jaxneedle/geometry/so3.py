@@ -1,0 +1,162 @@
+"""SO(3): axis-angle, unit quaternions (w, x, y, z), rotation matrices, Markley mean.
+
+All functions act on a single rotation (vmap them for batches), are jit-, vmap- and
+grad-safe, and stay finite (values and reverse-mode gradients) at rotation angles 0
+and pi thanks to the double-``where`` trick.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from jax import Array
+
+
+def _eps(x: Array) -> float:
+    return float(jnp.finfo(x.dtype).eps)
+
+
+def quat_from_axis_angle(omega: Array) -> Array:
+    """Unit quaternion (w, x, y, z) of the rotation ``exp(omega)``.
+
+    Args:
+      omega: (3,) axis-angle vector (rad).
+
+    Returns:
+      (4,) unit quaternion with w >= 0 for angles <= pi.
+    """
+    omega = jnp.asarray(omega)
+    sq = jnp.sum(omega * omega)
+    small = sq < 16.0 * _eps(omega)
+    sq_safe = jnp.where(small, 1.0, sq)
+    theta = jnp.sqrt(sq_safe)
+    half_sin_over = jnp.where(small, 0.5 - sq / 48.0, jnp.sin(0.5 * theta) / theta)
+    w = jnp.where(small, 1.0 - sq / 8.0, jnp.cos(0.5 * theta))
+    return jnp.concatenate([w[None], half_sin_over * omega])
+
+
+def axis_angle_from_quat(quat: Array) -> Array:
+    """Axis-angle vector (rad, angle in [0, pi]) of a unit quaternion (sign-invariant)."""
+    quat = jnp.asarray(quat)
+    quat = jnp.where(quat[0] < 0.0, -quat, quat)
+    w, xyz = quat[0], quat[1:]
+    sq = jnp.sum(xyz * xyz)
+    small = sq < 16.0 * _eps(quat)
+    sq_safe = jnp.where(small, 1.0, sq)
+    n = jnp.sqrt(sq_safe)
+    w_safe = jnp.where(small, jnp.where(jnp.abs(w) > 0.5, w, 1.0), 1.0)
+    factor = jnp.where(
+        small,
+        2.0 / w_safe * (1.0 - sq / (3.0 * w_safe * w_safe)),
+        2.0 * jnp.arctan2(n, w) / n,
+    )
+    return factor * xyz
+
+
+def quat_multiply(p: Array, q: Array) -> Array:
+    """Hamilton product ``p * q`` (the rotation q followed by p)."""
+    pw, px, py, pz = p[0], p[1], p[2], p[3]
+    qw, qx, qy, qz = q[0], q[1], q[2], q[3]
+    return jnp.stack(
+        [
+            pw * qw - px * qx - py * qy - pz * qz,
+            pw * qx + px * qw + py * qz - pz * qy,
+            pw * qy - px * qz + py * qw + pz * qx,
+            pw * qz + px * qy - py * qx + pz * qw,
+        ]
+    )
+
+
+def quat_conjugate(q: Array) -> Array:
+    return q * jnp.array([1.0, -1.0, -1.0, -1.0], dtype=q.dtype)
+
+
+def quat_normalize(q: Array) -> Array:
+    """Project onto the unit sphere (removes drift after many compositions)."""
+    return q / jnp.sqrt(jnp.maximum(jnp.sum(q * q), _eps(q)))
+
+
+def matrix_from_quat(q: Array) -> Array:
+    """(3, 3) rotation matrix of a unit quaternion (w, x, y, z)."""
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    return jnp.stack(
+        [
+            jnp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)]),
+            jnp.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)]),
+            jnp.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]),
+        ]
+    )
+
+
+def quat_from_matrix(rotation: Array) -> Array:
+    """Unit quaternion (w >= 0) of a rotation matrix (Shepperd's method, branch-free)."""
+    m = rotation
+    t = jnp.trace(m)
+    # Four candidate 4*q_k^2 values; pick the largest for conditioning.
+    cands = jnp.stack(
+        [1.0 + t, 1.0 + 2 * m[0, 0] - t, 1.0 + 2 * m[1, 1] - t, 1.0 + 2 * m[2, 2] - t]
+    )
+    k = jnp.argmax(cands)
+    s = 2.0 * jnp.sqrt(jnp.maximum(cands[k], _eps(m)))
+    q0 = jnp.stack(
+        [0.25 * s, (m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s]
+    )
+    q1 = jnp.stack(
+        [(m[2, 1] - m[1, 2]) / s, 0.25 * s, (m[0, 1] + m[1, 0]) / s, (m[0, 2] + m[2, 0]) / s]
+    )
+    q2 = jnp.stack(
+        [(m[0, 2] - m[2, 0]) / s, (m[0, 1] + m[1, 0]) / s, 0.25 * s, (m[1, 2] + m[2, 1]) / s]
+    )
+    q3 = jnp.stack(
+        [(m[1, 0] - m[0, 1]) / s, (m[0, 2] + m[2, 0]) / s, (m[1, 2] + m[2, 1]) / s, 0.25 * s]
+    )
+    q = jnp.stack([q0, q1, q2, q3])[k]
+    q = jnp.where(q[0] < 0.0, -q, q)
+    return quat_normalize(q)
+
+
+def exp(omega: Array) -> Array:
+    """Rotation matrix ``exp([omega]_x)`` of an axis-angle vector (rad)."""
+    return matrix_from_quat(quat_from_axis_angle(omega))
+
+
+def log(rotation: Array) -> Array:
+    """Axis-angle vector (rad, angle in [0, pi]) of a rotation matrix."""
+    return axis_angle_from_quat(quat_from_matrix(rotation))
+
+
+def compose(omega_a: Array, omega_b: Array) -> Array:
+    """Axis-angle of ``exp(omega_a) exp(omega_b)`` (the paper's ``a o b``)."""
+    return axis_angle_from_quat(
+        quat_multiply(quat_from_axis_angle(omega_a), quat_from_axis_angle(omega_b))
+    )
+
+
+def rotate(q: Array, v: Array) -> Array:
+    """Rotate a (3,) vector by a unit quaternion."""
+    return matrix_from_quat(q) @ v
+
+
+def angle_between(q_a: Array, q_b: Array) -> Array:
+    """Geodesic angle (rad) between two unit quaternions (sign-invariant)."""
+    d = jnp.abs(jnp.sum(q_a * q_b))
+    return 2.0 * jnp.arccos(jnp.clip(d, 0.0, 1.0))
+
+
+def markley_mean(quats: Array, weights: Array) -> Array:
+    """Weighted rotation average (Markley et al. 2007).
+
+    The eigenvector of the largest eigenvalue of ``sum_i w_i q_i q_i^T``; invariant to
+    the sign of each quaternion, exact for symmetric clouds, well defined near pi.
+
+    Args:
+      quats: (N, 4) unit quaternions.
+      weights: (N,) non-negative weights (need not be normalised).
+
+    Returns:
+      (4,) unit quaternion with w >= 0.
+    """
+    m = jnp.einsum("n,ni,nj->ij", weights, quats, quats)
+    _, vecs = jnp.linalg.eigh(m)
+    q = vecs[:, -1]
+    q = jnp.where(q[0] < 0.0, -q, q)
+    return quat_normalize(q)

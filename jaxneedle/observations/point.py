@@ -1,0 +1,31 @@
+"""Point observation (paper eq. 9-10): tail / tip projections, Gaussian in pixels."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from jax import Array
+
+from jaxneedle.observations import densities
+from jaxneedle.observations.params import ObsParams
+from jaxneedle.types import Scene
+
+
+def point_log_likelihood(
+    predicted_px: Array,
+    observed_px: Array,
+    valid: Array,
+    scene: Scene,
+    params: ObsParams,
+    robust: bool = False,
+) -> Array:
+    """Sum over cameras of log N(observed; predicted, sigma_c^2 I) for valid points.
+
+    Args:
+      predicted_px, observed_px: (C, 2).  valid: (C,) bool.
+      robust: mix in a uniform outlier density over the image.
+    """
+    ll = densities.gaussian_2d(observed_px - predicted_px, params.sigma_px)
+    if robust:
+        log_area = jnp.log(scene.image_size[:, 0] * scene.image_size[:, 1])
+        ll = densities.with_outliers(ll, params.outlier_prob, -log_area)
+    return jnp.sum(jnp.where(valid, ll, 0.0))

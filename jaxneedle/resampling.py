@@ -1,0 +1,67 @@
+"""Log-weight bookkeeping and resampling (stratified, as in the paper; systematic).
+
+Everything works on unnormalised log-weights.  NaN log-weights count as -inf; if every
+weight is -inf the weights are treated as uniform (the caller flags the collapse).
+The cumulative sum is renormalised by its last entry and indices are clipped, so float32
+round-off can never select an index past the end.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax import Array
+from jax.scipy.special import logsumexp
+
+
+def sanitize(log_weights: Array) -> Array:
+    """NaN -> -inf."""
+    return jnp.where(jnp.isnan(log_weights), -jnp.inf, log_weights)
+
+
+def normalize(log_weights: Array) -> tuple[Array, Array]:
+    """(normalised log-weights, log of the total).  Uniform if all are -inf."""
+    lw = sanitize(log_weights)
+    total = logsumexp(lw)
+    dead = ~jnp.isfinite(total)
+    n = lw.shape[0]
+    lw_norm = jnp.where(dead, -jnp.log(n) * jnp.ones_like(lw), lw - jnp.where(dead, 0.0, total))
+    return lw_norm, total
+
+
+def ess(log_weights: Array) -> Array:
+    """Effective sample size 1 / sum w_i^2 from (unnormalised) log-weights."""
+    lw, _ = normalize(log_weights)
+    return jnp.exp(-logsumexp(2.0 * lw))
+
+
+def _indices_from_uniforms(log_weights: Array, u: Array) -> Array:
+    lw, _ = normalize(log_weights)
+    w = jnp.exp(lw)
+    cdf = jnp.cumsum(w)
+    cdf = cdf / cdf[-1]
+    idx = jnp.searchsorted(cdf, u, side="right", method="sort")
+    return jnp.clip(idx, 0, log_weights.shape[0] - 1)
+
+
+def stratified(key: Array, log_weights: Array) -> Array:
+    """Stratified resampling (Kitagawa 1996): one uniform per stratum [i/N, (i+1)/N)."""
+    n = log_weights.shape[0]
+    u = (jnp.arange(n, dtype=jnp.float32) + jax.random.uniform(key, (n,))) / n
+    return _indices_from_uniforms(log_weights, u)
+
+
+def systematic(key: Array, log_weights: Array) -> Array:
+    """Systematic resampling: one shared uniform offset."""
+    n = log_weights.shape[0]
+    u = (jnp.arange(n, dtype=jnp.float32) + jax.random.uniform(key, ())) / n
+    return _indices_from_uniforms(log_weights, u)
+
+
+RESAMPLERS = {"stratified": stratified, "systematic": systematic}
+
+
+def get_resampler(name: str):
+    if name not in RESAMPLERS:
+        raise ValueError(f"resampling: expected one of {sorted(RESAMPLERS)}, got {name!r}")
+    return RESAMPLERS[name]

@@ -1,0 +1,189 @@
+"""Shared test fixtures and the hypothesis profile.
+
+`make_sequence` builds a small, geometrically consistent `Sequence` (a needle moving
+at constant velocity, seen by a ring of cameras that look at the origin), usable by
+every test module::
+
+    from conftest import make_sequence
+
+    seq = make_sequence(num_frames=4, num_cameras=2, num_body=3)
+
+The pixels are exact projections (plus optional Gaussian noise), the actions are the
+exact per-frame increments of the ground truth, and ``init_pose`` is the pose one
+step before frame 0, so ``actions[0]`` moves it onto ``gt_pose[0]``.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, settings
+
+from jaxneedle.contract import Sequence
+
+# Fixed seeds everywhere (derandomize): a failure reproduces on every run and machine.
+settings.register_profile(
+    "jaxneedle",
+    deadline=None,
+    derandomize=True,
+    max_examples=50,
+    print_blob=True,
+    suppress_health_check=[HealthCheck.too_slow],
+)
+settings.load_profile("jaxneedle")
+
+
+def rotvec_to_matrix(rotvec: np.ndarray) -> np.ndarray:
+    """Rodrigues via OpenCV (an independent reference for the library's own code)."""
+    R, _ = cv2.Rodrigues(np.asarray(rotvec, dtype=np.float64).reshape(3, 1))
+    return R
+
+
+def matrix_to_rotvec(R: np.ndarray) -> np.ndarray:
+    """Inverse Rodrigues via OpenCV."""
+    q, _ = cv2.Rodrigues(np.asarray(R, dtype=np.float64))
+    return q.reshape(3)
+
+
+def look_at_extrinsics(centre_ref: np.ndarray, target_ref: np.ndarray) -> np.ndarray:
+    """A (4, 4) OpenCV camera (x right, y down, z forward) at ``centre_ref``."""
+    z = target_ref - centre_ref
+    z = z / np.linalg.norm(z)
+    x = np.cross(np.array([0.0, 1.0, 0.0]), z)
+    x = x / np.linalg.norm(x)
+    y = np.cross(z, x)
+    R = np.stack([x, y, z])  # rows: camera axes in the reference frame
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = -R @ centre_ref
+    return T
+
+
+def project(K: np.ndarray, T: np.ndarray, points_ref: np.ndarray) -> np.ndarray:
+    """Pinhole projection of (..., 3) reference-frame points to (..., 2) pixels."""
+    cam = points_ref @ T[:3, :3].T + T[:3, 3]
+    uvw = cam @ K.T
+    return uvw[..., :2] / uvw[..., 2:3]
+
+
+def needle_points(radius_m: float, angles_rad: np.ndarray) -> np.ndarray:
+    """Needle-frame points on the circle at the given angles, (N, 3)."""
+    return np.stack(
+        [radius_m * np.cos(angles_rad), radius_m * np.sin(angles_rad), 0.0 * angles_rad], axis=-1
+    )
+
+
+def make_sequence(
+    num_frames: int = 4,
+    num_cameras: int = 2,
+    num_body: int = 3,
+    *,
+    seed: int = 0,
+    radius_m: float = 0.012,
+    arc_rad: float = 3.0 * np.pi / 4.0,
+    image_size: tuple[int, int] = (640, 480),
+    distance_m: float = 0.15,
+    noise_px: float = 0.0,
+    with_actions: bool = True,
+    with_init_pose: bool = True,
+    with_gt_pose: bool = True,
+    with_detection_image: bool = False,
+) -> Sequence:
+    """A small valid sequence (see the module docstring).
+
+    Args:
+      num_frames: T >= 1.
+      num_cameras: C >= 1 (camera 0 on the optical axis, the others on a ring).
+      num_body: M >= 0 body points, evenly spread strictly inside the arc.
+      seed: seeds the trajectory's velocity and the pixel noise.
+      radius_m: needle radius.
+      arc_rad: needle arc from tail to tip.
+      image_size: (width, height) of every camera.
+      distance_m: distance of the cameras from the origin.
+      noise_px: standard deviation of Gaussian pixel noise.
+      with_actions: include exact ``actions``.
+      with_init_pose: include ``init_pose`` (the pose one step before frame 0).
+      with_gt_pose: include ``gt_pose``.
+      with_detection_image: include a (T, C, H, W) uint8 image with the arc drawn.
+
+    Returns:
+      A `Sequence` that passes `validate_sequence`.
+    """
+    rng = np.random.default_rng(seed)
+    width, height = image_size
+    f_px = 1.25 * width
+    K = np.array([[f_px, 0.0, (width - 1) / 2.0], [0.0, f_px, (height - 1) / 2.0], [0.0, 0.0, 1.0]])
+    intrinsics = np.stack([K] * num_cameras)
+    extrinsics = []
+    for c in range(num_cameras):
+        if c == 0:
+            offset = np.zeros(2)
+        else:
+            phi = 2.0 * np.pi * (c - 1) / max(num_cameras - 1, 1)
+            offset = 0.2 * distance_m * np.array([np.cos(phi), np.sin(phi)])
+        centre = np.array([offset[0], offset[1], -distance_m])
+        extrinsics.append(look_at_extrinsics(centre, np.zeros(3)))
+    extrinsics = np.stack(extrinsics)
+
+    # Constant-velocity trajectory: b_t = b_0 + t v, R_t = exp(w) R_{t-1}.
+    b0 = np.array([0.002, -0.001, 0.003])
+    R0 = rotvec_to_matrix(np.array([0.5, 0.2, 0.3]))
+    v = rng.normal(0.0, 5e-4, size=3)
+    w = rng.normal(0.0, 0.02, size=3)
+    Rw = rotvec_to_matrix(w)
+    gt = np.zeros((num_frames, 6))
+    R = R0
+    for t in range(num_frames):
+        gt[t, :3] = b0 + t * v
+        gt[t, 3:] = matrix_to_rotvec(R)
+        R = Rw @ R
+    init_pose = np.concatenate([b0 - v, matrix_to_rotvec(Rw.T @ R0)])
+    actions = np.tile(np.concatenate([v, w]), (num_frames, 1))
+
+    body_angles = arc_rad * (np.arange(num_body) + 1.0) / (num_body + 1.0)
+    local = needle_points(radius_m, np.concatenate([[0.0, arc_rad], body_angles]))
+    tail = np.zeros((num_frames, num_cameras, 2))
+    tip = np.zeros((num_frames, num_cameras, 2))
+    body = np.zeros((num_frames, num_cameras, num_body, 2))
+    for t in range(num_frames):
+        pts_ref = local @ rotvec_to_matrix(gt[t, 3:]).T + gt[t, :3]
+        for c in range(num_cameras):
+            px = project(intrinsics[c], extrinsics[c], pts_ref)
+            px = px + rng.normal(0.0, noise_px, size=px.shape) if noise_px > 0 else px
+            tail[t, c], tip[t, c], body[t, c] = px[0], px[1], px[2:]
+
+    detection_image = None
+    if with_detection_image:
+        detection_image = np.zeros((num_frames, num_cameras, height, width), dtype=np.uint8)
+        arc_local = needle_points(radius_m, np.linspace(0.0, arc_rad, 64))
+        for t in range(num_frames):
+            pts_ref = arc_local @ rotvec_to_matrix(gt[t, 3:]).T + gt[t, :3]
+            for c in range(num_cameras):
+                px = project(intrinsics[c], extrinsics[c], pts_ref)
+                poly = np.round(px * 16).astype(np.int32).reshape(-1, 1, 2)
+                cv2.polylines(detection_image[t, c], [poly], False, 255, 2, cv2.LINE_AA, shift=4)
+
+    return Sequence(
+        intrinsics=intrinsics,
+        extrinsics=extrinsics,
+        image_size=np.tile(np.array([width, height], dtype=np.int64), (num_cameras, 1)),
+        needle_radius=float(radius_m),
+        needle_arc=float(arc_rad),
+        tail=tail,
+        tail_valid=np.ones((num_frames, num_cameras), dtype=bool),
+        tip=tip,
+        tip_valid=np.ones((num_frames, num_cameras), dtype=bool),
+        body=body,
+        body_valid=np.ones((num_frames, num_cameras, num_body), dtype=bool),
+        actions=actions if with_actions else None,
+        init_pose=init_pose if with_init_pose else None,
+        gt_pose=gt if with_gt_pose else None,
+        detection_image=detection_image,
+    )
+
+
+@pytest.fixture
+def sequence() -> Sequence:
+    """The default `make_sequence()` (2 cameras, 4 frames, 3 body slots)."""
+    return make_sequence()

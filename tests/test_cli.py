@@ -1,0 +1,474 @@
+"""Tests for the jaxneedle command line (jaxneedle.cli)."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+import sys
+import types
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from conftest import make_sequence
+
+from jaxneedle import cli, contract
+from jaxneedle.contract import TrackResult
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def run(argv, capsys):
+    """``main(argv)`` -> (exit code, stdout, stderr)."""
+    code = cli.main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def assert_one_line_error(code: int, err: str, *fragments: str) -> None:
+    assert code == 2
+    lines = err.splitlines()
+    assert len(lines) == 1, err
+    assert lines[0].startswith("jaxneedle: error: ")
+    for fragment in fragments:
+        assert fragment in lines[0], lines[0]
+
+
+def result_for(pose: np.ndarray, *, seconds_per_frame: float = 2e-3) -> TrackResult:
+    T = pose.shape[0]
+    return TrackResult(
+        pose=pose,
+        pose_cov=np.tile(np.eye(6) * 1e-6, (T, 1, 1)),
+        ess=np.linspace(100.0, 200.0, T),
+        log_evidence=np.zeros(T),
+        mode_weight=np.ones(T),
+        resampled=np.zeros(T, dtype=bool),
+        status=np.zeros(T, dtype=np.int32),
+        seconds_per_frame=seconds_per_frame,
+        model="2pt+em",
+        num_particles=256,
+    )
+
+
+def rotvec(R: np.ndarray) -> np.ndarray:
+    return cv2.Rodrigues(R)[0].reshape(3)
+
+
+def perturbed_pose(gt: np.ndarray, pos_mm, rot_deg, seed: int = 0) -> np.ndarray:
+    """``gt`` moved by exactly ``pos_mm`` / rotated (on the left) by ``rot_deg`` per frame."""
+    rng = np.random.default_rng(seed)
+    est = gt.copy()
+    for t in range(gt.shape[0]):
+        d = rng.normal(size=3)
+        a = rng.normal(size=3)
+        est[t, :3] += 1e-3 * pos_mm[t] * d / np.linalg.norm(d)
+        dR = cv2.Rodrigues(np.radians(rot_deg[t]) * a / np.linalg.norm(a))[0]
+        est[t, 3:] = rotvec(dR @ cv2.Rodrigues(gt[t, 3:])[0])
+    return est
+
+
+@pytest.fixture
+def files(tmp_path):
+    """A saved sequence (with gt_pose) and a result with known errors 1..4 mm / deg."""
+    seq = make_sequence(num_frames=4)
+    seq_path = contract.save_sequence(tmp_path / "seq.npz", seq)
+    est = perturbed_pose(seq.gt_pose, [1.0, 2.0, 3.0, 4.0], [4.0, 3.0, 2.0, 1.0])
+    out_path = contract.save_result(tmp_path / "out.npz", result_for(est))
+    return types.SimpleNamespace(dir=tmp_path, seq=seq_path, out=out_path, sequence=seq)
+
+
+# --------------------------------------------------------------------------------------
+# evaluate
+# --------------------------------------------------------------------------------------
+
+
+def _numbers(line: str) -> dict[str, float]:
+    return {k: float(v) for k, v in re.findall(r"(mean|median|rmse|final) (-?[\d.]+)", line)}
+
+
+def test_evaluate_prints_the_known_errors(files, capsys):
+    code, out, err = run(["evaluate", files.seq, files.out], capsys)
+    assert code == 0 and err == ""
+    lines = out.strip().splitlines()
+    assert lines[0].startswith("evaluate: 4 frames")
+    pos = _numbers(next(line for line in lines if line.startswith("position error (mm)")))
+    rot = _numbers(next(line for line in lines if line.startswith("rotation error (deg)")))
+    rmse = np.sqrt(np.mean(np.array([1.0, 2.0, 3.0, 4.0]) ** 2))
+    assert pos == pytest.approx({"mean": 2.5, "median": 2.5, "rmse": rmse, "final": 4.0}, abs=1e-4)
+    assert rot == pytest.approx({"mean": 2.5, "median": 2.5, "rmse": rmse, "final": 1.0}, abs=1e-4)
+
+
+def test_evaluate_json_and_skip(files, capsys):
+    code, out, _ = run(["evaluate", files.seq, files.out, "--skip", "2", "--json"], capsys)
+    assert code == 0
+    payload = json.loads(out)
+    assert payload["frames"] == 2 and payload["skip"] == 2
+    assert payload["position_mm"]["mean"] == pytest.approx(3.5, abs=1e-9)
+    assert payload["rotation_deg"]["mean"] == pytest.approx(1.5, abs=1e-9)
+    assert payload["position_mm"]["rmse"] == pytest.approx(np.sqrt(12.5), abs=1e-9)
+    # --json is also accepted before the command
+    code, out2, _ = run(["--json", "evaluate", files.seq, files.out, "--skip", "2"], capsys)
+    assert code == 0 and json.loads(out2) == payload
+
+
+def test_evaluate_without_ground_truth(files, capsys):
+    no_gt = contract.save_sequence(files.dir / "nogt.npz", make_sequence(with_gt_pose=False))
+    code, _, err = run(["evaluate", no_gt, files.out], capsys)
+    assert_one_line_error(code, err, "gt_pose:")
+
+
+def test_evaluate_frame_mismatch(files, capsys):
+    longer = contract.save_sequence(files.dir / "long.npz", make_sequence(num_frames=5))
+    code, _, err = run(["evaluate", longer, files.out], capsys)
+    assert_one_line_error(code, err, "pose:", "4 frames", "5")
+
+
+def test_evaluate_skip_too_large(files, capsys):
+    code, _, err = run(["evaluate", files.seq, files.out, "--skip", "4"], capsys)
+    assert_one_line_error(code, err, "skip:")
+
+
+# --------------------------------------------------------------------------------------
+# Bad input: one line on stderr, exit 2, nothing written
+# --------------------------------------------------------------------------------------
+
+
+def test_missing_file(tmp_path, capsys):
+    code, out, err = run(["evaluate", tmp_path / "nope.npz", tmp_path / "nope2.npz"], capsys)
+    assert_one_line_error(code, err, "path: no such file", "nope.npz")
+    assert out == ""
+
+
+@pytest.mark.parametrize("command", ["track", "evaluate"])
+def test_corrupt_npz(tmp_path, capsys, command, files):
+    bad = tmp_path / "corrupt.npz"
+    bad.write_bytes(b"PK\x03\x04 definitely not a zip archive")
+    out_path = tmp_path / "result.npz"
+    argv = (
+        ["track", bad, "-o", out_path, "--particles", "16"]
+        if command == "track"
+        else ["evaluate", bad, files.out]
+    )
+    code, _, err = run(argv, capsys)
+    assert_one_line_error(code, err, "path:", "corrupt.npz")
+    assert not out_path.exists()
+
+
+def test_sequence_with_a_bad_key(tmp_path, capsys):
+    arrays = contract.sequence_to_arrays(make_sequence())
+    arrays["extrinsics"] = arrays["extrinsics"].copy()
+    arrays["extrinsics"][1, :3, :3] *= 2.0  # not a rigid transform
+    np.savez(tmp_path / "bad.npz", **arrays)
+    out_path = tmp_path / "out.npz"
+    code, _, err = run(["track", tmp_path / "bad.npz", "-o", out_path], capsys)
+    assert_one_line_error(code, err, "extrinsics: camera 1:")
+    assert not out_path.exists()
+    assert sorted(os.listdir(tmp_path)) == ["bad.npz"]
+
+
+def test_bad_output_name_fails_before_any_work(files, capsys, monkeypatch):
+    def never(*args, **kwargs):
+        raise AssertionError("track must not run")
+
+    monkeypatch.setitem(sys.modules, "jaxneedle.api", types.SimpleNamespace(track=never))
+    code, _, err = run(["track", files.seq, "-o", files.dir / "result.txt"], capsys)
+    assert_one_line_error(code, err, "path: expected a file name ending in .npz")
+    code, _, err = run(["track", files.seq, "-o", files.dir / "no/dir/r.npz"], capsys)
+    assert_one_line_error(code, err, "path: directory")
+
+
+def test_unknown_model_name(files, capsys):
+    pytest.importorskip("jaxneedle.api")
+    out_path = files.dir / "unknown.npz"
+    argv = ["track", files.seq, "-o", out_path, "--model", "no-such-model", "--particles", "16"]
+    code, _, err = run(argv, capsys)
+    assert_one_line_error(code, err)
+    assert not out_path.exists()
+
+
+def test_missing_command_module(tmp_path, capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, "jaxneedle.bench", None)  # import raises ImportError
+    code, _, err = run(["bench", "--quick", "--out", tmp_path / "b"], capsys)
+    assert_one_line_error(code, err, "'bench' command needs jaxneedle.bench")
+
+
+def test_keyboard_interrupt(tmp_path, capsys, monkeypatch):
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setitem(sys.modules, "jaxneedle.demo", types.SimpleNamespace(run_demo=interrupted))
+    code, out, err = run(["demo", "--out", tmp_path], capsys)
+    assert code == 130 and out == ""
+    assert err.splitlines() == ["jaxneedle: interrupted"]
+
+
+def test_debug_shows_the_exception(tmp_path):
+    with pytest.raises(contract.ContractError, match=r"^path: no such file"):
+        cli.main(["--debug", "evaluate", str(tmp_path / "a.npz"), str(tmp_path / "b.npz")])
+
+
+def test_usage_errors_exit_2(capsys):
+    for argv in ([], ["track"], ["no-such-command"], ["track", "s.npz", "-o", "o.npz", "--x"]):
+        with pytest.raises(SystemExit) as info:
+            cli.main(argv)
+        assert info.value.code == 2
+    assert "usage:" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------------------
+# --help
+# --------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("command", [None, *cli.COMMANDS])
+def test_help(command, capsys):
+    argv = ["--help"] if command is None else [command, "--help"]
+    with pytest.raises(SystemExit) as info:
+        cli.main(argv)
+    assert info.value.code == 0
+    out = capsys.readouterr().out
+    assert out.startswith("usage: jaxneedle")
+    assert "example" in out
+    if command is not None:
+        assert f"jaxneedle {command}" in out.split("example")[-1]
+
+
+def test_commands_list_matches_the_parser():
+    parser = cli.build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, type(parser._subparsers._actions[-1])))
+    assert tuple(sub.choices) == cli.COMMANDS
+
+
+def test_python_dash_m(tmp_path):
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.run(
+        [sys.executable, "-m", "jaxneedle", "evaluate", "--help"],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=tmp_path,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "usage: jaxneedle evaluate" in proc.stdout
+    proc = subprocess.run(
+        [sys.executable, "-m", "jaxneedle", "evaluate", "a.npz", "b.npz"],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=tmp_path,
+        timeout=120,
+    )
+    assert proc.returncode == 2
+    assert proc.stderr.count("\n") == 1 and "Traceback" not in proc.stderr
+
+
+# --------------------------------------------------------------------------------------
+# Wiring of the commands to the library (stand-in modules record the calls)
+# --------------------------------------------------------------------------------------
+
+
+def test_track_wiring_summary_and_result(files, capsys, monkeypatch):
+    calls = []
+    est = perturbed_pose(files.sequence.gt_pose, [2.0] * 4, [3.0] * 4, seed=5)
+
+    def fake_track(seq, **kwargs):
+        calls.append((seq, kwargs))
+        return result_for(est, seconds_per_frame=1.5e-3)
+
+    monkeypatch.setitem(sys.modules, "jaxneedle.api", types.SimpleNamespace(track=fake_track))
+    out_path = files.dir / "tracked.npz"
+    argv = ["track", files.seq, "-o", out_path, "--particles", "256", "--seed", "3"]
+    code, out, err = run(argv, capsys)
+    assert code == 0 and err == ""
+    seq, kwargs = calls[-1]
+    assert isinstance(seq, contract.Sequence) and seq.num_frames == 4
+    assert kwargs == {
+        "model": "2pt+em",
+        "num_particles": 256,
+        "seed": 3,
+        "pixel_sigma": 1.0,
+        "ess_threshold": 0.5,
+    }
+    line = out.strip()
+    assert "\n" not in line
+    assert "4 frames" in line and "1.500 ms/frame" in line and "mean ESS 150.0/256" in line
+    assert "mean error 2.000 mm / 3.000 deg" in line
+    loaded = contract.load_result(out_path)
+    np.testing.assert_array_equal(loaded.pose, est)
+
+    argv += ["--motion-std", "0.001", "0.01", "--init-std", "0.002", "0.2"]
+    argv += ["--resample", "systematic", "--ess-threshold", "0.3", "--model", "nccs", "--json"]
+    code, out, _ = run(argv, capsys)
+    assert code == 0
+    _, kwargs = calls[-1]
+    assert kwargs["motion_std"] == (0.001, 0.01) and kwargs["init_std"] == (0.002, 0.2)
+    assert kwargs["resampling"] == "systematic" and kwargs["ess_threshold"] == 0.3
+    assert kwargs["model"] == "nccs"
+    payload = json.loads(out)
+    assert payload["frames"] == 4 and payload["ms_per_frame"] == pytest.approx(1.5)
+    assert payload["position_error_mm"] == pytest.approx(2.0, abs=1e-9)
+    assert payload["rotation_error_deg"] == pytest.approx(3.0, abs=1e-9)
+
+
+def test_track_library_error_writes_nothing(files, capsys, monkeypatch):
+    def bad_model(seq, **kwargs):
+        raise ValueError(f"model: unknown model {kwargs['model']!r}")
+
+    monkeypatch.setitem(sys.modules, "jaxneedle.api", types.SimpleNamespace(track=bad_model))
+    out_path = files.dir / "never.npz"
+    code, _, err = run(["track", files.seq, "-o", out_path, "--model", "bogus"], capsys)
+    assert_one_line_error(code, err, "model: unknown model 'bogus'")
+    assert not out_path.exists()
+
+
+def test_simulate_wiring(tmp_path, capsys, monkeypatch):
+    calls = []
+    seq = make_sequence(num_frames=3)
+
+    def fake_simulate(**kwargs):
+        calls.append(kwargs)
+        return types.SimpleNamespace(sequence=seq)
+
+    monkeypatch.setitem(
+        sys.modules, "jaxneedle.simulator", types.SimpleNamespace(simulate=fake_simulate)
+    )
+    out_path = tmp_path / "sim.npz"
+    code, out, _ = run(["simulate", "-o", out_path, "--motion", "moving", "--seed", "4"], capsys)
+    assert code == 0
+    assert calls[-1] == {
+        "scene": "paper",
+        "motion": "moving",
+        "num_frames": 60,
+        "sigma_px": 1.0,
+        "seed": 4,
+        "render": False,
+    }
+    assert f"wrote {out_path} (3 frames, 2 cameras, 3 body slots)" in out
+    np.testing.assert_array_equal(contract.load_sequence(out_path).tail, seq.tail)
+    argv = ["simulate", "-o", out_path, "--scene", "hd", "--frames", "3", "--sigma", "0.5"]
+    argv += ["--radius-m", "0.01", "--arc-rad", "3.1", "--outliers", "0.1", "--drop", "0.2"]
+    code, _, _ = run([*argv, "--render"], capsys)
+    assert code == 0
+    assert calls[-1] == {
+        "scene": "hd",
+        "motion": "static",
+        "num_frames": 3,
+        "sigma_px": 0.5,
+        "seed": 0,
+        "render": True,
+        "radius_m": 0.01,
+        "arc_rad": 3.1,
+        "outlier_rate": 0.1,
+        "drop_rate": 0.2,
+    }
+    with pytest.raises(SystemExit):
+        cli.main(["simulate", "-o", str(out_path), "--drop", "1.5"])
+
+
+def test_from_dlc_wiring(tmp_path, capsys, monkeypatch):
+    calls = []
+
+    def fake_from_dlc(**kwargs):
+        calls.append(kwargs)
+        return make_sequence(num_cameras=1, num_body=2)
+
+    monkeypatch.setitem(
+        sys.modules, "jaxneedle.dlc", types.SimpleNamespace(sequence_from_dlc=fake_from_dlc)
+    )
+    out_path = tmp_path / "dlc.npz"
+    argv = ["from-dlc", "--camera", "l.h5", "--camera", "r.csv", "--calibration", "c.yaml"]
+    argv += ["--radius-m", "0.012", "--arc-rad", "2.36", "--body", "b1", "b2", "-o", out_path]
+    code, out, _ = run([*argv, "--json"], capsys)
+    assert code == 0
+    assert calls[-1] == {
+        "camera_files": ["l.h5", "r.csv"],
+        "calibration": "c.yaml",
+        "radius_m": 0.012,
+        "arc_rad": 2.36,
+        "actions": None,
+        "likelihood_threshold": 0.6,
+        "tail": "tail",
+        "tip": "tip",
+        "body": ["b1", "b2"],
+    }
+    payload = json.loads(out)
+    assert payload["cameras"] == 1 and payload["body_slots"] == 2
+    assert contract.load_sequence(out_path).num_cameras == 1
+
+
+@pytest.mark.parametrize(
+    "command, module, func",
+    [
+        ("demo", "jaxneedle.demo", "run_demo"),
+        ("reproduce", "jaxneedle.experiments", "reproduce"),
+        ("bench", "jaxneedle.bench", "run_suite"),
+    ],
+)
+def test_directory_commands_wiring(tmp_path, capsys, monkeypatch, command, module, func):
+    calls = []
+
+    def fake(out_dir, **kwargs):
+        calls.append((out_dir, kwargs))
+        return {"summary_line": f"{command}: 1.25 mm", "position_mm": np.float64(1.25)}
+
+    monkeypatch.setitem(sys.modules, module, types.SimpleNamespace(**{func: fake}))
+    code, out, _ = run([command, "--out", tmp_path / "o", "--quick"], capsys)
+    assert code == 0 and out == f"{command}: 1.25 mm\n"
+    expected = {"quick": True} if command == "bench" else {"quick": True, "progress": True}
+    assert calls[-1] == (tmp_path / "o", expected)
+    code, out, _ = run(["--quiet", "--json", command, "--out", tmp_path / "o"], capsys)
+    assert code == 0
+    payload = json.loads(out)
+    assert payload["position_mm"] == 1.25 and payload["out_dir"] == str(tmp_path / "o")
+    if command != "bench":
+        assert calls[-1][1] == {"quick": False, "progress": False}
+
+
+@pytest.mark.slow
+def test_track_then_evaluate_end_to_end(tmp_path, capsys):
+    """The real filter through the CLI: the summary line agrees with `evaluate`."""
+    pytest.importorskip("jaxneedle.api")
+    seq_path = contract.save_sequence(tmp_path / "seq.npz", make_sequence(num_frames=3))
+    out_path = tmp_path / "out.npz"
+    argv = ["--json", "track", seq_path, "-o", out_path, "--particles", "64", "--seed", "1"]
+    code, out, err = run(argv, capsys)
+    assert code == 0, err
+    tracked = json.loads(out)
+    result = contract.load_result(out_path)
+    assert result.pose.shape == (3, 6) and result.num_particles == 64
+    assert tracked["mean_ess"] == pytest.approx(float(np.mean(result.ess)))
+    assert 1.0 <= tracked["mean_ess"] <= 64.0
+    code, out, _ = run(["--json", "evaluate", seq_path, out_path], capsys)
+    assert code == 0
+    evaluated = json.loads(out)
+    assert evaluated["position_mm"]["mean"] == pytest.approx(tracked["position_error_mm"])
+    assert evaluated["rotation_deg"]["mean"] == pytest.approx(tracked["rotation_error_deg"])
+
+
+# --------------------------------------------------------------------------------------
+# The README Quickstart and .ci/run agree
+# --------------------------------------------------------------------------------------
+
+
+def quickstart_commands() -> list[str]:
+    text = (ROOT / "README.md").read_text(encoding="utf-8")
+    section = text.split("## Quickstart", 1)[1].split("\n## ", 1)[0]
+    block = re.search(r"```(?:bash|sh|console)?\n(.*?)```", section, re.S)
+    assert block is not None, "no code block in the Quickstart"
+    return [line.strip() for line in block.group(1).splitlines() if line.strip()]
+
+
+def test_readme_quickstart_has_two_commands_that_ci_runs():
+    commands = quickstart_commands()
+    assert len(commands) == 2
+    install, test = commands
+    assert 'pip install ".[test]"' in install and install.endswith("jaxneedle demo")
+    assert test.startswith("python -m pytest")
+    ci = (ROOT / ".ci" / "run").read_text(encoding="utf-8")
+    assert 'pip install ".[test]"' in ci
+    assert "jaxneedle demo" in ci
+    assert test in ci
