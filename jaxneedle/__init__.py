@@ -39,7 +39,6 @@ _SHELL = {
     "simulate": ("jaxneedle.simulator", "simulate"),
     "Faults": ("jaxneedle.simulator", "Faults"),
     "scene_config": ("jaxneedle.simulator", "scene_config"),
-    "detect": ("jaxneedle.detect", "detect"),
     "crlb": ("jaxneedle.crlb", None),
 }
 
@@ -66,7 +65,6 @@ __all__ = [
     "TrackResult",
     "Tracker",
     "crlb",
-    "detect",
     "frame_at",
     "frame_log_likelihood",
     "frames_from_sequence",

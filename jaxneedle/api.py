@@ -30,6 +30,7 @@ from jaxneedle.types import Frame, Scene
 DEFAULT_MOTION_STD = (1e-4, 1e-3)  # per frame: position (m), rotation (rad)
 DEFAULT_INIT_STD = (2e-3, 0.05)  # around a given init_pose: position (m), rotation (rad)
 DEFAULT_CHUNK = 64
+DEFAULT_REINIT_AFTER = 3  # consecutive inconsistent frames before re-initialising
 DTYPE = jnp.float32
 
 
@@ -130,16 +131,23 @@ def make_options(
     resampling: str = "stratified",
     ess_threshold: float = 0.5,
     obs_params: ObsParams | None = None,
+    reinit_after: int = DEFAULT_REINIT_AFTER,
 ) -> Options:
-    """Validate the user's options (host side) and build config and parameters."""
+    """Validate the user's options (host side) and build config and parameters.
+
+    ``reinit_after``: re-initialise from the detections after this many consecutive
+    inconsistent frames (``jaxneedle.filter.STATUS_INCONSISTENT``); 0 disables it.
+    """
     model = presets.get_model(model)
     num_particles = _check_int("num_particles", num_particles, 1)
     seed = _check_int("seed", seed, 0)
+    reinit_after = _check_int("reinit_after", reinit_after, 0)
     config = pf.FilterConfig(
         model=model,
         num_particles=num_particles,
         resampling=resampling,
         ess_threshold=float(ess_threshold),
+        reinit_after=reinit_after,
     )
     pos, rot = _pair("motion_std", motion_std, DEFAULT_MOTION_STD)
     sigma = _check_sigma(pixel_sigma, num_cameras)
@@ -181,17 +189,25 @@ def _transport_back(prior: pf.Prior, actions: np.ndarray, upto: int) -> pf.Prior
     return prior._replace(means=jax.vmap(move)(prior.means))
 
 
-_prior_from_frame_jit = jax.jit(initialise.prior_from_frame)
+_prior_from_frames_jit = jax.jit(initialise.prior_from_frames)
+
+#: Frames used to sharpen the automatic initialisation (see initialise.prior_from_frames).
+DEFAULT_INIT_WINDOW = 10
 
 
-def initial_prior(seq: Sequence, scene: Scene, frames: Frame, opts: Options) -> pf.Prior:
-    """The prior: around ``init_pose`` if given, else from the first usable frame."""
+def initial_prior(
+    seq: Sequence, scene: Scene, frames: Frame, opts: Options, window: int = DEFAULT_INIT_WINDOW
+) -> pf.Prior:
+    """The prior: around ``init_pose`` if given, else from the first usable frame
+    (its candidates refined over up to ``window`` frames)."""
     pos_std, rot_std = opts.init_std
     if seq.init_pose is not None:
         std = jnp.asarray([pos_std] * 3 + [rot_std] * 3, DTYPE)
         return pf.prior_from_pose(jnp.asarray(seq.init_pose, DTYPE), std)
     t0 = _first_initialisable_frame(seq)
-    prior, ok = _prior_from_frame_jit(frame_at(frames, t0), scene, opts.params.obs.sigma_px)
+    k = max(1, min(window, seq.num_frames - t0))
+    win = jax.tree_util.tree_map(lambda a: a[t0 : t0 + k], frames)
+    prior, ok = _prior_from_frames_jit(win, scene, opts.params.obs.sigma_px)
     if not bool(ok):
         raise ValueError(
             f"init_pose: could not reconstruct a needle pose from frame {t0}'s detections; "
@@ -265,6 +281,7 @@ def track(
     ess_threshold: float = 0.5,
     obs_params: ObsParams | None = None,
     chunk_size: int = DEFAULT_CHUNK,
+    reinit_after: int = DEFAULT_REINIT_AFTER,
 ) -> TrackResult:
     """Track the needle through a whole sequence (Algorithm 1, offline).
 
@@ -281,6 +298,9 @@ def track(
       ess_threshold: resample when ESS < ess_threshold * N.
       obs_params: full observation parameters (overrides ``pixel_sigma``).
       chunk_size: frames per compiled scan chunk.
+      reinit_after: re-initialise from the detections after this many consecutive
+        inconsistent frames (status bit ``STATUS_INCONSISTENT``; the re-seeded frame has
+        ``STATUS_REINITIALISED``); 0 disables it.
 
     Returns:
       A ``TrackResult`` (the contract's result fields).
@@ -307,6 +327,7 @@ def track(
         resampling,
         ess_threshold,
         obs_params,
+        reinit_after,
     )
     chunk_size = _check_int("chunk_size", chunk_size, 1)
     scene = scene_from_sequence(seq)
@@ -402,14 +423,19 @@ def track_batch(
     obs_params: ObsParams | None = None,
     chunk_size: int = DEFAULT_CHUNK,
     devices=None,
+    reinit_after: int = DEFAULT_REINIT_AFTER,
 ) -> list[TrackResult]:
     """Track many sequences at once (``vmap`` over sequences), same options as ``track``.
 
     Sequences may differ in length and number of body slots (padded and masked); they
     must have the same number of cameras.  Sequence ``b`` uses seed ``seed + b``.
     With several devices (``devices``, default all of ``jax.devices()``) the batch is
-    sharded over them (``jax.sharding``); results equal the single-device run.
-    ``seconds_per_frame`` is the batch wall time divided by the total number of frames.
+    sharded over them (``jax.sharding``, see ``jaxneedle.sharding``; a batch that does
+    not divide evenly is padded); results equal the single-device run to float32
+    round-off.  ``seconds_per_frame`` is the batch wall time divided by the total number
+    of frames.  Under ``vmap`` the re-initialisation branch (``reinit_after`` > 0) is
+    evaluated on every frame (``lax.cond`` becomes a select): ``reinit_after=0`` is
+    faster when track loss is not a concern.
     """
     seqs = [_load(s) for s in sequences]
     if not seqs:
@@ -428,6 +454,7 @@ def track_batch(
         resampling,
         ess_threshold,
         obs_params,
+        reinit_after,
     )
     chunk_size = _check_int("chunk_size", chunk_size, 1)
     m = max(s.num_body for s in seqs)
@@ -546,6 +573,7 @@ class Tracker:
         resampling: str = "stratified",
         ess_threshold: float = 0.5,
         obs_params: ObsParams | None = None,
+        reinit_after: int = DEFAULT_REINIT_AFTER,
     ):
         self._template = _scene_template(scene, _check_int("num_body", num_body, 0), init_pose)
         self._opts = make_options(
@@ -559,6 +587,7 @@ class Tracker:
             resampling,
             ess_threshold,
             obs_params,
+            reinit_after,
         )
         if self._opts.config.model.needs_images:
             raise ValueError("model: the online Tracker does not support nccs (needs images)")

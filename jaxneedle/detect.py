@@ -13,9 +13,10 @@ tip, and ``num_body`` points on the body (place on the arc unknown).  The pipeli
 3. *Ordering*: geodesic distances (8-connected Dijkstra inside the mask) from one end
    give every pixel its place along the curve; coverage-weighted centroids of 1 px
    slices of that distance form a sub-pixel centreline, tail or tip first.
-4. *Ends*: a quadratic fitted to each end of the centreline is extrapolated, the
-   coverage profile along it gives the half-intensity crossing, and the end point is
-   that crossing less the half line width (the round cap of the drawn needle).
+4. *Ends*: a quadratic fitted to each end of the centreline is extrapolated; along
+   it the steepest fall of the needle level is the half-intensity edge of the round
+   cap, and the end point lies half a line width inside it (the width: a low
+   percentile of the cross-section widths, steepest rise to steepest fall).
 5. *Tail vs tip*: the thread leaves the tail; pixels next to each end that are at
    least halfway from the tissue's colour to neutral grey in ``G - max(R, B)``
    ("greenness") but dark in the needle score are thread pixels.  The end with
@@ -40,7 +41,14 @@ import numpy as np
 
 from jaxneedle.contract import Sequence, validate_sequence
 
-__all__ = ["Detections", "DetectorParams", "detect", "detect_sequence", "measure_detector"]
+__all__ = [
+    "Detections",
+    "DetectorParams",
+    "detect",
+    "detect_sequence",
+    "detection_errors",
+    "measure_detector",
+]
 
 
 class Detections(NamedTuple):
@@ -260,8 +268,8 @@ def detect(
 
     Example:
       >>> sim = simulate(scene="paper", num_frames=1, render=True)  # doctest: +SKIP
-      >>> det = detect(sim.images[0, 0])                           # doctest: +SKIP
-      >>> det.tail_valid, det.tail_px                              # doctest: +SKIP
+      >>> det = detect(sim.images[0, 0])  # doctest: +SKIP
+      >>> det.tail_valid, det.tail_px  # doctest: +SKIP
       (True, array([143.2, 115.5]))
     """
     img = np.asarray(image)

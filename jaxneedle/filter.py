@@ -33,6 +33,9 @@ STATUS_RESAMPLED = 4
 STATUS_BIMODAL = 8  #: two separated modes; the estimate is the dominant one
 STATUS_LOW_ESS = 16  #: ESS below 1% of N after the update
 STATUS_REINITIALISED = 32  #: the cloud was re-seeded from the detections
+#: The frame's log-evidence is far below what the noise model predicts (see
+#: ``evidence_deficit``): the detections disagree with the predicted needle.
+STATUS_INCONSISTENT = 64
 
 
 @dataclasses.dataclass(frozen=True)
@@ -51,6 +54,18 @@ class FilterConfig:
     #: (4 / (N (d + 2)))^(1 / (d + 4)), d = 6.  Keeps duplicates apart when the
     #: likelihood is sharp; 0 disables it.
     jitter_scale: float = 0.5
+    #: Track-loss detection: a frame is flagged ``STATUS_INCONSISTENT`` when its
+    #: log-evidence lies more than this many nats per observation below the zero-residual
+    #: reference (``evidence_deficit``).  Clean runs stay near 1-2 nats per observation;
+    #: a lost track (or a detector fault) goes far above.  Only the point and body terms
+    #: have a reference: models with an ellipse, pose or nccs term never flag.
+    inconsistency_nats: float = 8.0
+    #: Re-initialise from the detections (``initialise.prior_from_frame``) after this many
+    #: consecutive inconsistent frames; 0 disables it (and keeps it out of the compiled
+    #: step).
+    reinit_after: int = 3
+    #: Fraction of the cloud, the lowest-weight particles, re-seeded at a re-initialisation.
+    reinit_fraction: float = 0.5
 
     def __post_init__(self):
         if int(self.num_particles) < 1:
@@ -58,6 +73,13 @@ class FilterConfig:
         resampling.get_resampler(self.resampling)
         if not 0.0 <= float(self.ess_threshold) <= 1.0:
             raise ValueError(f"ess_threshold: expected in [0, 1], got {self.ess_threshold}")
+        if not float(self.inconsistency_nats) > 0.0:
+            raise ValueError(f"inconsistency_nats: expected > 0, got {self.inconsistency_nats}")
+        reinit = self.reinit_after
+        if isinstance(reinit, bool) or not isinstance(reinit, int) or reinit < 0:
+            raise ValueError(f"reinit_after: expected an integer >= 0, got {reinit!r}")
+        if not 0.0 < float(self.reinit_fraction) <= 1.0:
+            raise ValueError(f"reinit_fraction: expected in (0, 1], got {self.reinit_fraction}")
 
 
 class FilterParams(NamedTuple):
@@ -80,6 +102,8 @@ class FilterState(NamedTuple):
     quat: Array  # (N, 4) unit quaternions of R_ref_needle
     log_weight: Array  # (N,) normalised log-weights
     key: Array  # PRNG key
+    #: () int32 consecutive inconsistent frames (track-loss counter, see FilterConfig).
+    lost_frames: Array = 0
 
 
 class StepInfo(NamedTuple):
@@ -128,7 +152,13 @@ def init(key: Array, prior: Prior, config: FilterConfig) -> FilterState:
     positions, quats = sample_prior(sub, prior, config.num_particles)
     n = config.num_particles
     log_w = jnp.full((n,), -jnp.log(n), positions.dtype)
-    return FilterState(position=positions, quat=quats, log_weight=log_w, key=key)
+    return FilterState(
+        position=positions,
+        quat=quats,
+        log_weight=log_w,
+        key=key,
+        lost_frames=jnp.zeros((), jnp.int32),
+    )
 
 
 def particle_log_likelihoods(
@@ -162,12 +192,186 @@ def regularize(
     c = jax.lax.stop_gradient(cov) * bandwidth**2 + jnp.eye(6, dtype=dtype) * 1e-18
     chol = jnp.linalg.cholesky(c)
     chol = jnp.where(jnp.all(jnp.isfinite(chol)), chol, jnp.zeros_like(chol))
-    delta = jax.random.normal(key, (positions.shape[0], 6), dtype) @ chol.T
+    z = motion.standard_normal(key, (positions.shape[0], 6), dtype)
+    # z @ chol.T as explicit multiply-adds: XLA fuses them with the perturbation below.
+    delta = sum(z[:, k : k + 1] * chol[None, :, k] for k in range(6))
+    return motion.perturb_left(positions, quats, delta)
 
-    def rot(d, q):
-        return so3.quat_normalize(so3.quat_multiply(so3.quat_from_axis_angle(d), q))
 
-    return positions + delta[:, :3], jax.vmap(rot)(delta[:, 3:], quats)
+# --------------------------------------------------------------------------- track loss
+
+
+def has_reference(model: presets.ObservationModel) -> bool:
+    """Whether ``reference_log_likelihood`` covers every term of ``model`` (point and
+    body terms only; the ellipse, pose and nccs terms have no zero-residual peak)."""
+    return not (model.ellipse or model.pose or model.nccs)
+
+
+def reference_log_likelihood(
+    frame: Frame, scene: Scene, obs: ObsParams, model: presets.ObservationModel
+) -> Array:
+    """The log-likelihood of a perfect explanation of the frame: every valid tail, tip
+    and body detection with zero residual (the peak of each term's density, outlier
+    mixture included).  Under the noise model the log-likelihood at the true pose is
+    this minus half a chi-square with one degree of freedom per residual coordinate.
+    """
+    from jaxneedle.observations import densities
+
+    ref = jnp.zeros((), obs.sigma_px.dtype)
+    sigma = obs.sigma_px
+    log_area = jnp.log(scene.image_size[:, 0] * scene.image_size[:, 1])
+    log_len = 0.5 * jnp.log(jnp.sum(scene.image_size**2, axis=-1))
+    point_peak = -densities.LOG_2PI - 2.0 * jnp.log(sigma)  # (C,)
+    if model.robust:
+        point_peak = densities.with_outliers(point_peak, obs.outlier_prob, -log_area)
+    if model.tail:
+        ref += jnp.sum(jnp.where(frame.tail_valid, point_peak, 0.0))
+    if model.tip:
+        ref += jnp.sum(jnp.where(frame.tip_valid, point_peak, 0.0))
+    if model.body is not None:
+        body_valid = frame.body_valid
+        if model.tip_as_body:
+            body_valid = jnp.concatenate([body_valid, frame.tip_valid[:, None]], axis=1)
+        if model.body == "fps":
+            body_peak = point_peak
+        else:
+            body_peak = -0.5 * densities.LOG_2PI - jnp.log(sigma)
+            if model.robust:
+                body_peak = densities.with_outliers(body_peak, obs.outlier_prob, -log_len)
+        ref += jnp.sum(jnp.where(body_valid, body_peak[:, None], 0.0))
+    return ref
+
+
+def evidence_deficit(log_evidence: Array, reference: Array, num_observations: Array) -> Array:
+    """Nats per observation by which the log-evidence falls short of the reference.
+
+    About 1 (half a chi-square per coordinate, plus the prediction's spread) when the
+    predicted cloud explains the detections; ``inf`` when no particle does; 0 when there
+    is nothing to explain.
+    """
+    num = jnp.maximum(num_observations, 1).astype(reference.dtype)
+    deficit = (reference - log_evidence) / num
+    deficit = jnp.where(jnp.isnan(deficit), jnp.inf, deficit)
+    return jnp.where(num_observations > 0, deficit, 0.0)
+
+
+def _reseed(
+    key: Array,
+    positions: Array,
+    quats: Array,
+    log_weight: Array,
+    joint_log_weight: Array,
+    frame: Frame,
+    scene: Scene,
+    params: FilterParams,
+    config: FilterConfig,
+    reference: Array,
+    num_obs: Array,
+) -> tuple[Array, Array, Array, Array]:
+    """Sensor resetting (Lenser & Veloso 2000): replace the lowest-weight particles by
+    draws from ``prior_from_frame`` of this frame's detections, which share equally the
+    mass of their mean likelihood.  Accepted only when the frame could be reconstructed
+    and the re-seeded particles explain it well (the best one's evidence deficit at most
+    half the flag threshold, their mean likelihood above the old cloud's); otherwise the
+    cloud is returned unchanged.
+
+    Returns:
+      (positions, quats, normalised log-weights, accepted () bool)
+    """
+    from jaxneedle import initialise  # initialise imports this module
+
+    n = config.num_particles
+    n_new = max(1, min(n, int(round(config.reinit_fraction * n))))
+    prior, ok = initialise.prior_from_frame(frame, scene, params.obs.sigma_px)
+    new_pos, new_quat = sample_prior(key, prior, n_new)
+    new_ll, _ = particle_log_likelihoods(new_pos, new_quat, frame, scene, params.obs, config.model)
+    new_ll = resampling.sanitize(new_ll)
+    new_evidence = logsumexp(new_ll) - jnp.log(n_new)  # log mean likelihood
+    # The new particles already are draws from (an approximation of) p(x | o_t): they
+    # share their mass, (n_new / n) times their mean likelihood, equally; weighting each
+    # by p(o_t | x) again would count the frame twice and, on a rig that cannot tell the
+    # two circle poses apart in one frame, drop one of them before later frames decide.
+    new_lw = jnp.full((n_new,), new_evidence - jnp.log(n), joint_log_weight.dtype)
+    # Stricter than the flag: the best re-seeded particle must explain the frame about as
+    # well as a tracked needle does (clean frames: 0.5-2 nats per observation), so a
+    # frame with outliers, or one that only a wrong pose half-explains, does not hijack
+    # the cloud; and the re-seeded cloud must explain it better than the lost one.
+    best_deficit = evidence_deficit(jnp.max(new_ll), reference, num_obs)
+    old_evidence = logsumexp(joint_log_weight)
+    accept = ok & (best_deficit <= 0.5 * config.inconsistency_nats) & (new_evidence > old_evidence)
+    idx = jnp.argsort(joint_log_weight)[:n_new]  # the lowest weights
+    pos = positions.at[idx].set(new_pos)
+    quat = quats.at[idx].set(new_quat)
+    lw = joint_log_weight.at[idx].set(new_lw)
+    lw = lw - logsumexp(lw)
+    return (
+        jnp.where(accept, pos, positions),
+        jnp.where(accept, quat, quats),
+        jnp.where(accept, lw, log_weight),
+        accept,
+    )
+
+
+def _track_loss(
+    lost_frames: Array,
+    positions: Array,
+    quats: Array,
+    log_weight: Array,
+    joint_log_weight: Array,
+    log_z: Array,
+    num_obs: Array,
+    key: Array,
+    frame: Frame,
+    scene: Scene,
+    params: FilterParams,
+    config: FilterConfig,
+) -> tuple[Array, Array, Array, Array, Array, Array]:
+    """The consistency test and, after ``reinit_after`` inconsistent frames in a row, the
+    re-initialisation (under ``lax.cond``: outside ``vmap`` the normal path skips it).
+
+    ``log_weight`` is the updated, normalised cloud; ``joint_log_weight`` the unnormalised
+    ``log w_prev + log p(o | x)`` (-inf everywhere after a weight collapse) and ``log_z``
+    its log-sum (the frame's log-evidence, -inf on a collapse).  Frames without
+    detections leave the counter as it is.
+
+    Returns:
+      (positions, quats, log-weights, lost_frames, inconsistent, reinitialised)
+    """
+    lost_frames = jnp.asarray(lost_frames, jnp.int32)
+    if not has_reference(config.model):
+        false = jnp.zeros((), bool)
+        return positions, quats, log_weight, lost_frames, false, false
+    reference = reference_log_likelihood(frame, scene, params.obs, config.model)
+    deficit = evidence_deficit(lax.stop_gradient(log_z), reference, num_obs)
+    inconsistent = (num_obs > 0) & (deficit > config.inconsistency_nats)
+    lost_frames = jnp.where(inconsistent, lost_frames + 1, jnp.where(num_obs > 0, 0, lost_frames))
+    if config.reinit_after == 0:
+        return positions, quats, log_weight, lost_frames, inconsistent, jnp.zeros((), bool)
+
+    def reseed(args):
+        pos, q, lw = args
+        return _reseed(
+            jax.random.fold_in(key, 1),
+            pos,
+            q,
+            lw,
+            joint_log_weight,
+            frame,
+            scene,
+            params,
+            config,
+            reference,
+            num_obs,
+        )
+
+    def keep(args):
+        return (*args, jnp.zeros((), bool))
+
+    positions, quats, log_weight, reinit = lax.cond(
+        lost_frames >= config.reinit_after, reseed, keep, (positions, quats, log_weight)
+    )
+    lost_frames = jnp.where(reinit, 0, lost_frames)
+    return positions, quats, log_weight, lost_frames, inconsistent, reinit
 
 
 def step(
@@ -188,6 +392,20 @@ def step(
     lw = jnp.where(collapse, lw_prev, lw)
     log_evidence = jnp.where(collapse, 0.0, log_z)
     lw = lw - logsumexp(lw)
+    positions, quats, lw, lost_frames, inconsistent, reinit = _track_loss(
+        state.lost_frames,
+        positions,
+        quats,
+        lw,
+        lw_prev + ll,
+        log_z,
+        num_obs,
+        k_resample,
+        frame,
+        scene,
+        params,
+        config,
+    )
 
     est = estimate_lib.weighted_estimate(positions, quats, lw)
     ess = resampling.ess(lw)
@@ -218,6 +436,8 @@ def step(
         | jnp.where(do_resample, STATUS_RESAMPLED, 0)
         | jnp.where(est.bimodal, STATUS_BIMODAL, 0)
         | jnp.where(ess < 0.01 * n, STATUS_LOW_ESS, 0)
+        | jnp.where(reinit, STATUS_REINITIALISED, 0)
+        | jnp.where(inconsistent, STATUS_INCONSISTENT, 0)
     ).astype(jnp.int32)
     info = StepInfo(
         pose=est.pose,
@@ -229,7 +449,7 @@ def step(
         status=status,
         num_observations=num_obs.astype(jnp.int32),
     )
-    return FilterState(positions, quats, lw, key), info
+    return FilterState(positions, quats, lw, key, lost_frames), info
 
 
 def run(

@@ -1,7 +1,7 @@
 """sampleInitial: the prior over the first pose.
 
 Either a Gaussian around a given ``init_pose``, or — like the paper's automatic start —
-from one frame's detections: every camera's fitted ellipse gives two circle poses
+from the detections of the first frame (optionally sharpened by a short window of frames): every camera's fitted ellipse gives two circle poses
 (``geometry.circle_pose``); each candidate is refined by Levenberg-Marquardt on that
 frame's reprojection residuals (tail, tip, Sampson distances of the body points, in all
 cameras), and the prior is a mixture of Laplace approximations (Gaussian with the
@@ -44,19 +44,39 @@ def frame_residuals(
     return jnp.concatenate([r_tail.ravel(), r_tip.ravel(), r_body.ravel()])
 
 
-def refine_pose(
-    pose: Array, frame: Frame, scene: Scene, sigma_px: Array, iterations: int = 15
-) -> tuple[Array, Array, Array]:
-    """Levenberg-Marquardt on ``frame_residuals`` from a starting pose.
+def window_residuals(
+    position: Array, rotation: Array, frames: Frame, scene: Scene, sigma_px: Array
+) -> Array:
+    """``frame_residuals`` over a window of K frames (leading axis K) whose first frame
+    has the given pose; later poses follow the frames' actions (no process noise)."""
+    first = jax.tree_util.tree_map(lambda a: a[0], frames)
+    rest = jax.tree_util.tree_map(lambda a: a[1:], frames)
+    r0 = frame_residuals(position, rotation, first, scene, sigma_px)
 
-    The update is a left perturbation: ``b += d_b``, ``R = exp(d_r) R``.
+    def body(carry, frame):
+        b, rot = carry
+        b = b + frame.action[:3]
+        rot = so3.exp(frame.action[3:]) @ rot
+        return (b, rot), frame_residuals(b, rot, frame, scene, sigma_px)
+
+    _, rs = lax.scan(body, (position, rotation), rest)
+    return jnp.concatenate([r0, rs.ravel()])
+
+
+def refine_pose(
+    pose: Array, frames: Frame, scene: Scene, sigma_px: Array, iterations: int = 15
+) -> tuple[Array, Array, Array]:
+    """Levenberg-Marquardt on ``window_residuals`` from a starting pose.
+
+    ``frames`` has a leading window axis K (K = 1: one frame).  The update is a left
+    perturbation: ``b += d_b``, ``R = exp(d_r) R``.
 
     Returns:
       (pose (6,), cost () = sum of squared whitened residuals, hessian (6, 6) = J^T J)
     """
 
     def resid(delta, b, rot):
-        return frame_residuals(b + delta[:3], so3.exp(delta[3:]) @ rot, frame, scene, sigma_px)
+        return window_residuals(b + delta[:3], so3.exp(delta[3:]) @ rot, frames, scene, sigma_px)
 
     zero = jnp.zeros(6, pose.dtype)
     b0, r0 = pose[:3], so3.exp(pose[3:])
@@ -84,13 +104,23 @@ def refine_pose(
     b, rot, _, cost = lax.fori_loop(
         0, iterations, body, (b0, r0, jnp.asarray(1e-3, pose.dtype), c0)
     )
-    jac = jax.jacfwd(resid)(zero, b, rot)
     pose_out = jnp.concatenate([b, so3.log(rot)])
-    return pose_out, cost, jac.T @ jac
+    return pose_out, cost, jnp.zeros((6, 6), pose.dtype)
 
 
-def prior_from_frame(
-    frame: Frame,
+def _hessian_first_frame(pose: Array, frame: Frame, scene: Scene, sigma_px: Array) -> Array:
+    zero = jnp.zeros(6, pose.dtype)
+    b, rot = pose[:3], so3.exp(pose[3:])
+
+    def resid(delta):
+        return frame_residuals(b + delta[:3], so3.exp(delta[3:]) @ rot, frame, scene, sigma_px)
+
+    jac = jax.jacfwd(resid)(zero)
+    return jac.T @ jac
+
+
+def prior_from_frames(
+    frames: Frame,
     scene: Scene,
     sigma_px: Array,
     *,
@@ -98,7 +128,14 @@ def prior_from_frame(
     min_weight: float = 0.1,
     iterations: int = 15,
 ) -> tuple[Prior, Array]:
-    """Prior from one frame's detections (jittable).
+    """Prior at the first frame of a window of K frames (leading axis K; jittable).
+
+    Candidates come from the first frame's ellipses; each is refined by LM on the whole
+    window (the actions chain the poses), which averages the pixel noise of K frames and
+    separates the two circle solutions.  The mixture weights use the window costs.  The
+    covariance is the inflated Laplace covariance of the FIRST frame alone, so the
+    filter, which processes the window's frames again, does not count their information
+    twice (the window only sharpens the mean and the mode choice).
 
     Args:
       inflation: factor on the Laplace standard deviations (the Gauss-Newton covariance
@@ -108,6 +145,7 @@ def prior_from_frame(
     Returns:
       (prior with 4C components, ok () bool: at least one candidate exists)
     """
+    frame = jax.tree_util.tree_map(lambda a: a[0], frames)
     # Candidates from both fits: the direct fit often returns a hyperbola on short noisy
     # arcs; the ellipse-specific fit always returns an ellipse but shrinks short arcs.
     cands = [
@@ -128,9 +166,10 @@ def prior_from_frame(
     ]
     poses = jnp.concatenate([c[0] for c in cands])
     ok = jnp.concatenate([c[2] for c in cands])
-    refined, cost, hess = jax.vmap(lambda p: refine_pose(p, frame, scene, sigma_px, iterations))(
+    refined, cost, _ = jax.vmap(lambda p: refine_pose(p, frames, scene, sigma_px, iterations))(
         poses
     )
+    hess = jax.vmap(lambda p: _hessian_first_frame(p, frame, scene, sigma_px))(refined)
     max_std = jnp.asarray([MAX_PRIOR_STD[0]] * 3 + [MAX_PRIOR_STD[1]] * 3, poses.dtype)
     prior_info = jnp.diag(1.0 / max_std**2)
 
@@ -150,3 +189,11 @@ def prior_from_frame(
     chol = jnp.where(ok[:, None, None], chol, jnp.diag(max_std)[None])
     refined = jnp.where(ok[:, None], refined, 0.0)
     return Prior(means=refined, chol=chol, weights=weights), any_ok
+
+
+def prior_from_frame(
+    frame: Frame, scene: Scene, sigma_px: Array, **kwargs
+) -> tuple[Prior, Array]:
+    """``prior_from_frames`` with a window of one frame."""
+    frames = jax.tree_util.tree_map(lambda a: a[None], frame)
+    return prior_from_frames(frames, scene, sigma_px, **kwargs)

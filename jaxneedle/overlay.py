@@ -27,7 +27,7 @@ from jaxneedle.contract import Sequence, TrackResult, validate_result, validate_
 
 __all__ = ["draw_overlay", "plot_tracking", "project_needle", "write_overlays"]
 
-# Colours as (B, G, R) for BGR images; draw_overlay(..., color_order="rgb") swaps them.
+# Colours as (B, G, R); draw_overlay swaps them for RGB images (color_order="rgb").
 GREEN = (0, 255, 0)
 RED = (0, 0, 255)
 BLUE = (255, 0, 0)
@@ -238,7 +238,7 @@ def draw_overlay(
     detections: Mapping[str, Any] | Any | None = None,
     gt_pose: np.ndarray | None = None,
     label: str | None = None,
-    color_order: str = "bgr",
+    color_order: str = "rgb",
     thickness_px: int | None = None,
 ) -> np.ndarray:
     """Draw the tracked needle (and optionally detections, ground truth, a label).
@@ -257,15 +257,22 @@ def draw_overlay(
         as in `jaxneedle.detect.Detections`); missing masks mean valid.
       gt_pose: optional ``(6,)`` true pose, drawn as a thin dashed white curve.
       label: optional text, top left.
-      color_order: ``"bgr"`` (OpenCV) or ``"rgb"``: the channel order of ``image``.
+      color_order: the channel order of ``image``: ``"rgb"`` (jaxneedle's convention,
+        as rendered by `jaxneedle.render`) or ``"bgr"`` (OpenCV's, e.g. ``cv2.imread``).
       thickness_px: curve thickness; default ``max(1, round(min(H, W) / 200))``.
 
     Returns:
       A new ``(H, W, 3)`` uint8 image.
 
     Example:
-      >>> img = draw_overlay(frame, result.pose[t], seq.intrinsics[0], seq.extrinsics[0],
-      ...                    seq.needle_radius, seq.needle_arc)  # doctest: +SKIP
+      >>> img = draw_overlay(
+      ...     frame,
+      ...     result.pose[t],
+      ...     seq.intrinsics[0],
+      ...     seq.extrinsics[0],
+      ...     seq.needle_radius,
+      ...     seq.needle_arc,
+      ... )  # doctest: +SKIP
     """
     img = np.asarray(image)
     if img.dtype != np.uint8 or img.ndim not in (2, 3) or (img.ndim == 3 and img.shape[2] != 3):
@@ -347,7 +354,7 @@ def write_overlays(
     mp4: bool = True,
     fps: float = 30.0,
     scale: int = 2,
-    color_order: str = "bgr",
+    color_order: str = "rgb",
 ) -> dict[str, Any]:
     """Write overlay frames (PNG) and an overlay video (MP4) of one camera.
 
@@ -369,8 +376,8 @@ def write_overlays(
       mp4: also write ``overlay_cam{camera}.mp4`` (every frame, fourcc ``mp4v``).
       fps: video frame rate.
       scale: integer upscale factor (>= 1).
-      color_order: channel order of ``images`` (``"bgr"`` or ``"rgb"``); files are
-        written in OpenCV's BGR order either way.
+      color_order: channel order of ``images``: ``"rgb"`` (the simulator's frames) or
+        ``"bgr"``; the PNG / MP4 files get the true colours either way.
 
     Returns:
       ``{"png": [paths], "mp4": path or None, "frame_size": (w, h), "warnings": [str]}``;
@@ -382,7 +389,11 @@ def write_overlays(
     seq = validate_sequence(sequence)
     res = validate_result(result)
     imgs = np.asarray(images)
-    if imgs.dtype != np.uint8 or imgs.ndim not in (4, 5) or (imgs.ndim == 5 and imgs.shape[-1] != 3):
+    if (
+        imgs.dtype != np.uint8
+        or imgs.ndim not in (4, 5)
+        or (imgs.ndim == 5 and imgs.shape[-1] != 3)
+    ):
         raise ValueError(
             f"images: expected a (T, C, H, W, 3) uint8 array, got {imgs.shape} {imgs.dtype}"
         )
@@ -460,6 +471,7 @@ def write_overlays(
                 detections=det,
                 gt_pose=None if seq.gt_pose is None else seq.gt_pose[t],
                 label=label,
+                color_order="bgr",
             )
             if png_every and t % png_every == 0:
                 path = out / f"cam{camera}_frame_{t:05d}.png"
@@ -484,9 +496,7 @@ def write_overlays(
     return {"png": png_paths, "mp4": mp4_path, "frame_size": (width, height), "warnings": warnings}
 
 
-def plot_tracking(
-    result: TrackResult, sequence: Sequence, path: str | os.PathLike
-) -> Path:
+def plot_tracking(result: TrackResult, sequence: Sequence, path: str | os.PathLike) -> Path:
     """Plot tracking diagnostics over time and save them as a PNG (atomically).
 
     Panels: position error (mm) and rotation error (deg) against ``sequence.gt_pose``

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
-from jax import Array
+from jax import Array, lax
 from jax.scipy.special import logsumexp
 
 
@@ -36,12 +36,33 @@ def ess(log_weights: Array) -> Array:
 
 
 def _indices_from_uniforms(log_weights: Array, u: Array) -> Array:
+    """Ancestor indices ``searchsorted(cdf, u, side="right")`` for stratum uniforms.
+
+    ``u`` must be sorted with ``u_j`` in (or within round-off of) the stratum
+    ``[j / N, (j + 1) / N)``, as stratified and systematic resampling draw them.  Then the
+    number of uniforms below ``cdf_i`` is ``floor(N cdf_i)`` up to a few strata, so it is
+    found by comparing ``cdf_i`` with the five uniforms around that stratum, and the
+    indices follow by counting: ``idx_j = #{i : c_i <= j}`` with ``c_i = #{j : u_j <
+    cdf_i}`` (a scatter-add and a cumulative sum).  O(N), versus O(N log N) for a sort
+    or binary search, and exactly the same indices.
+    """
+    n = log_weights.shape[0]
     lw, _ = normalize(log_weights)
     w = jnp.exp(lw)
     cdf = jnp.cumsum(w)
     cdf = cdf / cdf[-1]
-    idx = jnp.searchsorted(cdf, u, side="right", method="sort")
-    return jnp.clip(idx, 0, log_weights.shape[0] - 1)
+    u = u.astype(cdf.dtype)
+    # c_i = #{j : u_j < cdf_i}: all j below the window count, none above it.
+    base = jnp.clip(jnp.floor(cdf * n).astype(jnp.int32) - 2, 0, n)
+    count = base
+    for offset in range(5):
+        j = base + offset
+        below = (j < n) & (u[jnp.clip(j, 0, n - 1)] < cdf)
+        count = count + below.astype(jnp.int32)
+    count = lax.cummax(count)  # monotone even if the float cumsum is not
+    hist = jnp.zeros((n + 1,), jnp.int32).at[count].add(1)
+    idx = jnp.cumsum(hist[:n])
+    return jnp.clip(idx, 0, n - 1)
 
 
 def stratified(key: Array, log_weights: Array) -> Array:

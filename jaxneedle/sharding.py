@@ -1,39 +1,93 @@
 """Spreading a batch of sequences over devices with ``jax.sharding``.
 
-The leading (batch) axis of every array is split over a 1-D ``Mesh`` named "batch"
-(``NamedSharding(mesh, P("batch"))``).  With one device this is a no-op.  For several
-hosts, call ``jax.distributed.initialize()`` first on every host; ``jax.devices()`` then
-lists the devices of all hosts and the same code shards over them.
+The leading (batch) axis of every array is split over a 1-D ``Mesh`` whose one axis
+is named ``"batch"`` (``NamedSharding(mesh, PartitionSpec("batch"))``); the jitted,
+vmapped filter then runs each device's slice of the batch on that device (the
+sequences are independent, so XLA inserts no communication).  With one device this
+is a no-op.
+
+A batch whose size B is not a multiple of the device count D is padded to the next
+multiple with copies of its last element, so every device gets the same share; the
+caller keeps the first B results (``jaxneedle.api.track_batch`` does).  Typed PRNG
+key arrays (``jax.random.key``) are padded and placed like any other leaf.
+
+Several hosts (multi-process JAX, e.g. a GPU cluster): on every host, before any
+other JAX call, run::
+
+    import jax
+
+    jax.distributed.initialize()
+
+(the coordinator address, process count and process id come from the cluster
+environment, e.g. SLURM, Open MPI or Cloud TPU, or are passed as arguments).
+
+``jax.devices()`` then lists the devices of *all* processes, ``jax.local_devices()``
+those of this process.  ``track_batch`` converts its results to NumPy on the host, so
+it needs every shard to be addressable by the calling process: in a multi-process job
+give each process its own share of the sequences and call
+``track_batch(my_share, ..., devices=jax.local_devices())`` (no communication
+between processes; gather the results with your own job tooling, or with
+``jax.experimental.multihost_utils.process_allgather``).  Passing the global
+``jax.devices()`` of a multi-process job to ``track_batch`` is not supported.
+
+Results: the same as the single-device run to float32 round-off, usually bitwise (the
+per-sequence computation is identical on every device, but XLA may compile the
+sharded program with different fusion and reduction order, so bitwise equality across
+device counts is not promised).
 """
 
 from __future__ import annotations
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 
 def batch_mesh(devices=None) -> Mesh:
+    """A 1-D mesh with axis ``"batch"`` over ``devices`` (default ``jax.devices()``)."""
     devices = list(jax.devices() if devices is None else devices)
+    if not devices:
+        raise ValueError("devices: expected at least one device, got none")
     return Mesh(np.array(devices), ("batch",))
 
 
-def shard_batch(tree, devices=None):
-    """Place a pytree whose leaves share a leading batch axis B onto the mesh.
+def padded_size(batch_size: int, num_devices: int) -> int:
+    """The smallest multiple of ``num_devices`` that is >= ``batch_size``."""
+    return -(-batch_size // num_devices) * num_devices
 
-    Uses as many devices as divide B (falls back to fewer devices if B is not a
-    multiple of the device count).
+
+def _pad_leading(a, total: int):
+    extra = total - a.shape[0]
+    if extra == 0:
+        return a
+    tail = jnp.repeat(a[-1:], extra, axis=0)
+    return jnp.concatenate([a, tail], axis=0)
+
+
+def shard_batch(tree, devices=None):
+    """Place a pytree whose leaves share a leading batch axis B onto the batch mesh.
+
+    Args:
+      tree: arrays (typed PRNG keys included) with a common leading axis B >= 1.
+      devices: the devices to use, default ``jax.devices()`` (all hosts' devices after
+        ``jax.distributed.initialize()``).
+
+    Returns:
+      The tree, sharded over the devices along the leading axis; with D > 1 devices its
+      leading axis is padded to ``padded_size(B, D)`` with copies of element B - 1.
+      With one device the tree is returned unchanged.
+
+    Raises:
+      ValueError: leaves with different leading sizes.
     """
     devices = list(jax.devices() if devices is None else devices)
     leaves = jax.tree_util.tree_leaves(tree)
     if not leaves or len(devices) <= 1:
         return tree
-    b = leaves[0].shape[0]
-    n = len(devices)
-    while b % n:
-        n -= 1
-    if n <= 1:
-        return tree
-    mesh = batch_mesh(devices[:n])
-    sharding = NamedSharding(mesh, PartitionSpec("batch"))
-    return jax.tree_util.tree_map(lambda a: jax.device_put(a, sharding), tree)
+    sizes = {int(np.shape(a)[0]) for a in leaves}
+    if len(sizes) != 1:
+        raise ValueError(f"tree: expected one leading batch size, got {sorted(sizes)}")
+    total = padded_size(sizes.pop(), len(devices))
+    sharding = NamedSharding(batch_mesh(devices), PartitionSpec("batch"))
+    return jax.tree_util.tree_map(lambda a: jax.device_put(_pad_leading(a, total), sharding), tree)

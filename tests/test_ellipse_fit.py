@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import cv2
 import jax
 import jax.numpy as jnp
@@ -26,20 +28,68 @@ def x64():
     jax.config.update("jax_enable_x64", False)
 
 
-# One compiled version per fit (eager dispatch of many small ops is slow on 2 cores).
-direct = jax.jit(fit_ellipse_direct, static_argnames="constant_at")
-fitzgibbon = jax.jit(fit_ellipse_fitzgibbon)
+# Every test runs its point sets through ONE compiled, vmapped value-and-gradient
+# function per fit and dtype, padded to (B_PAD, K_PAD) with invalid garbage rows: few
+# compilations (the costly part on 2 shared cores), and padding is exercised throughout.
+B_PAD, K_PAD = 32, 64
+_COMPILED = {}
+
+
+def _loss(fn, px, valid):
+    fits = jax.vmap(fn)(px, valid)
+    e = fits.ellipse
+    per_set = e.center_px @ jnp.asarray([0.3, -0.7], px.dtype) + jnp.sum(e.semi_axes_px, -1)
+    return jnp.sum(per_set + e.angle_rad), fits
+
+
+def _compiled(name):
+    if name not in _COMPILED:
+        fn = {
+            "direct": fit_ellipse_direct,
+            "fitzgibbon": fit_ellipse_fitzgibbon,
+            "pixel_origin": functools.partial(fit_ellipse_direct, constant_at="pixel_origin"),
+        }[name]
+        _COMPILED[name] = jax.jit(jax.value_and_grad(functools.partial(_loss, fn), has_aux=True))
+    return _COMPILED[name]
+
+
+def pad_batch(sets, dtype, fill=1e4):
+    """List of (pts (K, 2), valid (K,)) -> padded (B_PAD, K_PAD, 2), (B_PAD, K_PAD)."""
+    assert len(sets) <= B_PAD
+    px = np.full((B_PAD, K_PAD, 2), fill)
+    valid = np.zeros((B_PAD, K_PAD), bool)
+    for i, (pts, ok) in enumerate(sets):
+        px[i, : len(pts)] = pts
+        valid[i, : len(pts)] = ok
+    return jnp.asarray(px, dtype), jnp.asarray(valid)
+
+
+def fit_batch(name, sets, dtype=jnp.float64, fill=1e4):
+    """Fit every set; returns the per-set fits (NumPy) and d loss / d px (B_PAD, K_PAD, 2)."""
+    px, valid = pad_batch(sets, dtype, fill)
+    (_, fits), grads = _compiled(name)(px, valid)
+    assert fits.conic.dtype == dtype
+    fits = jax.tree_util.tree_map(np.asarray, fits)
+    per_set = [jax.tree_util.tree_map(lambda leaf, i=i: leaf[i], fits) for i in range(len(sets))]
+    return per_set, np.asarray(grads)
+
+
+def all_valid(pts):
+    return pts, np.ones(len(pts), bool)
 
 
 # ---------------------------------------------------------------- NumPy references
 
 
 def ellipse_points(center, semi_axes, angle, t):
-    """Points of an ellipse (float64 NumPy) at parameters t."""
+    """Points of ellipses (float64 NumPy): centre (..., 2), semi-axes (..., 2), angle (...),
+    parameters t (..., K) -> (..., K, 2)."""
+    center, semi_axes = np.asarray(center, float), np.asarray(semi_axes, float)
+    angle = np.asarray(angle, float)[..., None]
     ca, sa = np.cos(angle), np.sin(angle)
-    x = semi_axes[0] * np.cos(t)
-    y = semi_axes[1] * np.sin(t)
-    return np.stack([center[0] + ca * x - sa * y, center[1] + sa * x + ca * y], axis=-1)
+    x = semi_axes[..., :1] * np.cos(t)
+    y = semi_axes[..., 1:] * np.sin(t)
+    return np.stack([center[..., :1] + ca * x - sa * y, center[..., 1:] + sa * x + ca * y], axis=-1)
 
 
 def np_conic_params(conic):
@@ -100,7 +150,7 @@ def assert_fit_matches(fit, center, semi, angle, tol_px, tol_rad):
 
 
 def all_finite(fit: EllipseFit) -> bool:
-    return all(bool(jnp.all(jnp.isfinite(leaf))) for leaf in jax.tree_util.tree_leaves(fit))
+    return all(bool(np.all(np.isfinite(leaf))) for leaf in jax.tree_util.tree_leaves(fit))
 
 
 # ---------------------------------------------------------------- direct fit
@@ -108,21 +158,21 @@ def all_finite(fit: EllipseFit) -> bool:
 
 def test_direct_five_exact_points_recovers_ellipse(x64):
     rng = np.random.default_rng(0)
-    n = 64
+    n = B_PAD
     centers, semis, angles = random_ellipses(rng, n)
-    t = np.sort(rng.uniform(0.0, 2 * np.pi, size=(n, 5)), axis=1)
-    t[:, 1:] = t[:, :1] + np.linspace(0.0, 1.0, 5)[1:] * rng.uniform(2.4, 2 * np.pi, (n, 1))
-    pts = np.stack([ellipse_points(c, s, a, tt) for c, s, a, tt in zip(centers, semis, angles, t)])
-    fits = jax.jit(jax.vmap(fit_ellipse_direct))(jnp.asarray(pts), jnp.ones((n, 5), bool))
-    assert np.all(np.asarray(fits.status) == STATUS_OK)
-    for i in range(n):
-        fit_i = jax.tree_util.tree_map(lambda leaf, i=i: leaf[i], fits)
+    t = rng.uniform(0.0, 2 * np.pi, size=(n, 1)) + np.linspace(0.0, 1.0, 5) * rng.uniform(
+        2.4, 2 * np.pi - 0.3, (n, 1)
+    )
+    pts = ellipse_points(centers, semis, angles, t)
+    fits, _ = fit_batch("direct", [all_valid(p) for p in pts])
+    for i, fit_i in enumerate(fits):
+        assert int(fit_i.status) == STATUS_OK
         assert_fit_matches(fit_i, centers[i], semis[i], angles[i], 1e-6, 1e-8)
         # Independent float64 NumPy solve of the paper's 5x5 system in pixels.
         ref_c, ref_s, ref_a = np_conic_params(paper_solve_np(pts[i]))
         assert_fit_matches(fit_i, ref_c, ref_s, ref_a, 1e-6, 1e-8)
         # The returned pixel conic is normalised and vanishes on the points.
-        conic = np.asarray(fit_i.conic)
+        conic = fit_i.conic
         assert np.isclose(np.linalg.norm(conic), 1.0) and conic[0, 0] + conic[1, 1] > 0
         assert_fit_matches(fit_i, *np_conic_params(conic), 1e-6, 1e-8)
 
@@ -130,91 +180,88 @@ def test_direct_five_exact_points_recovers_ellipse(x64):
 def test_direct_least_squares_matches_numpy(x64):
     """More than 5 noisy points: both constraint choices against float64 NumPy lstsq."""
     rng = np.random.default_rng(1)
+    sets = []
     for _ in range(10):
         center, semi, angle = (x[0] for x in random_ellipses(rng, 1))
-        t = rng.uniform(0.0, 2 * np.pi, 30)
-        pts = ellipse_points(center, semi, angle, t) + rng.normal(0.0, 0.5, (30, 2))
+        pts = ellipse_points(center, semi, angle, rng.uniform(0.0, 2 * np.pi, 30))
+        pts = pts + rng.normal(0.0, 0.5, (30, 2))
         valid = np.ones(30, bool)
-        valid[[3, 17]] = False  # masked rows must not count
-        pts[~valid] = 1e4  # ... whatever their value
+        valid[[3, 17]] = False  # masked rows must not count ...
+        pts[~valid] = -3e3  # ... whatever their value
+        sets.append((pts, valid))
+    fits_px, _ = fit_batch("pixel_origin", sets)
+    fits_c, _ = fit_batch("direct", sets)
+    for (pts, valid), fit_px, fit_c in zip(sets, fits_px, fits_c, strict=True):
         good = pts[valid]
-
-        fit_px = direct(jnp.asarray(pts), jnp.asarray(valid), constant_at="pixel_origin")
-        assert int(fit_px.status) == STATUS_OK
+        assert int(fit_px.status) == STATUS_OK and int(fit_c.status) == STATUS_OK
         assert_fit_matches(fit_px, *np_conic_params(paper_solve_np(good)), 1e-6, 1e-8)
-
         # "centroid": the same least squares in Hartley-normalised coordinates.
         mean = good.mean(0)
         scale = np.sqrt(2) / np.linalg.norm(good - mean, axis=1).mean()
         conic_n = paper_solve_np((good - mean) * scale)
         h = np.array([[scale, 0, -scale * mean[0]], [0, scale, -scale * mean[1]], [0, 0, 1]])
-        fit_c = direct(jnp.asarray(pts), jnp.asarray(valid))
-        assert int(fit_c.status) == STATUS_OK
         assert_fit_matches(fit_c, *np_conic_params(h.T @ conic_n @ h), 1e-6, 1e-8)
 
 
-def test_direct_hyperbola_and_too_few_points(x64):
-    def padded(p, valid=None, k=8):
-        """Pad to k rows with invalid garbage (one compiled shape for all cases)."""
-        valid = np.ones(len(p), bool) if valid is None else np.asarray(valid)
-        out = np.full((k, 2), 7e3)
-        out[: len(p)] = p
-        return jnp.asarray(out), jnp.asarray(np.concatenate([valid, np.zeros(k - len(p), bool)]))
-
+def _bad_sets(rng):
+    """good, hyperbola, 4 valid, none valid, collinear, repeated point."""
+    good = ellipse_points([900.0, 700.0], [40.0, 20.0], 0.4, rng.uniform(0, 6.28, 12))
     # 5 points on the hyperbola x^2/9 - y^2/4 = 1 (both branches), scaled and shifted.
     s = np.array([-1.0, -0.3, 0.5, 1.2, 0.8])
     branch = np.array([1, 1, 1, -1, -1])
-    pts = np.stack([branch * 3 * np.cosh(s), 2 * np.sinh(s)], -1) * 10 + [400.0, 300.0]
-    fit = direct(*padded(pts))
-    assert int(fit.status) == STATUS_NOT_ELLIPSE and all_finite(fit)
-    # Fitzgibbon never returns a hyperbola.
-    fz = fitzgibbon(*padded(pts))
-    assert int(fz.status) == STATUS_OK
+    hyper = np.stack([branch * 3 * np.cosh(s), 2 * np.sinh(s)], -1) * 10 + [400.0, 300.0]
     line = np.stack([np.linspace(0, 100, 7), 2 * np.linspace(0, 100, 7) + 5], -1)
-    for fn in (direct, fitzgibbon):
-        # Fewer than 5 valid points.
-        few = fn(*padded(pts, [True, True, False, True, True]))
-        assert int(few.status) == STATUS_TOO_FEW_POINTS and all_finite(few)
-        none = fn(*padded(pts, np.zeros(5, bool)))
-        assert int(none.status) == STATUS_TOO_FEW_POINTS and all_finite(none)
-        # Collinear points: degenerate.
-        deg = fn(*padded(line))
-        assert int(deg.status) == STATUS_DEGENERATE and all_finite(deg)
-    # A static K < 5 is padded internally.
-    tiny = direct(jnp.asarray(pts[:3]), jnp.ones(3, bool))
-    assert int(tiny.status) == STATUS_TOO_FEW_POINTS and all_finite(tiny)
+    return [
+        all_valid(good),
+        all_valid(hyper),
+        (good, np.arange(12) < 4),
+        (good, np.zeros(12, bool)),
+        all_valid(line),
+        all_valid(np.full((7, 2), 321.0)),
+    ]
 
 
-def test_no_nan_under_vmap_mixed_batch():
-    """float32, jit + vmap, a batch mixing good, hyperbolic, sparse, collinear, empty sets."""
-    rng = np.random.default_rng(2)
-    k = 12
-    good = ellipse_points([900.0, 700.0], [40.0, 20.0], 0.4, rng.uniform(0, 6.28, k))
-    s = np.linspace(-1.0, 1.0, k)
-    hyper = np.stack([np.where(s > 0.3, -1, 1) * 30 * np.cosh(s), 20 * np.sinh(s)], -1) + 500
-    line = np.stack([np.linspace(0, 100, k), np.linspace(0, 50, k)], -1)
-    same = np.full((k, 2), 321.0)
-    pts = np.stack([good, hyper, good, line, same, np.zeros((k, 2)), np.full((k, 2), np.nan)])
-    valid = np.ones((7, k), bool)
-    valid[2, 4:] = False  # 4 valid points
-    valid[5] = False
-    valid[6] = False  # NaN pixels, all invalid
-    for fn in (fit_ellipse_direct, fit_ellipse_fitzgibbon):
-        fits = jax.jit(jax.vmap(fn))(jnp.asarray(pts, jnp.float32), jnp.asarray(valid))
-        assert all_finite(fits)
-        status = np.asarray(fits.status)
-        assert status[0] == STATUS_OK
-        assert status[1] == (STATUS_NOT_ELLIPSE if fn is fit_ellipse_direct else STATUS_OK)
-        assert status[2] == STATUS_TOO_FEW_POINTS
-        assert status[3] == STATUS_DEGENERATE and status[4] == STATUS_DEGENERATE
-        assert status[5] == STATUS_TOO_FEW_POINTS and status[6] == STATUS_TOO_FEW_POINTS
-        # Gradients stay finite for every member of the mixed batch.
-        grads = jax.jit(
-            jax.grad(
-                lambda p, fn=fn: jnp.sum(jax.vmap(fn)(p, jnp.asarray(valid)).ellipse.center_px)
-            )
-        )(jnp.asarray(np.nan_to_num(pts), jnp.float32))
-        assert bool(jnp.all(jnp.isfinite(grads)))
+EXPECTED_STATUS = {
+    "direct": [
+        STATUS_OK,
+        STATUS_NOT_ELLIPSE,
+        STATUS_TOO_FEW_POINTS,
+        STATUS_TOO_FEW_POINTS,
+        STATUS_DEGENERATE,
+        STATUS_DEGENERATE,
+    ],
+    "fitzgibbon": [
+        STATUS_OK,
+        STATUS_OK,
+        STATUS_TOO_FEW_POINTS,
+        STATUS_TOO_FEW_POINTS,
+        STATUS_DEGENERATE,
+        STATUS_DEGENERATE,
+    ],
+}  # fmt: skip  (Fitzgibbon never returns a hyperbola)
+
+
+@pytest.mark.parametrize("name", ["direct", "fitzgibbon"])
+def test_status_codes_float64(x64, name):
+    fits, grads = fit_batch(name, _bad_sets(np.random.default_rng(2)))
+    assert [int(f.status) for f in fits] == EXPECTED_STATUS[name]
+    assert all(all_finite(f) for f in fits) and np.all(np.isfinite(grads))
+
+
+@pytest.mark.parametrize("name", ["direct", "fitzgibbon"])
+def test_no_nan_float32_mixed_batch_with_nan_padding(name):
+    """float32, jit + vmap + grad, a batch mixing good and bad sets, NaN in invalid rows."""
+    fits, grads = fit_batch(name, _bad_sets(np.random.default_rng(2)), jnp.float32, np.nan)
+    assert [int(f.status) for f in fits] == EXPECTED_STATUS[name]
+    assert all(all_finite(f) for f in fits)
+    assert np.all(np.isfinite(grads))  # also for the degenerate members
+
+
+def test_static_k_below_five_is_padded():
+    pts = np.array([[1.0, 2.0], [3.0, 1.0], [2.0, 5.0]])
+    fit = jax.jit(fit_ellipse_direct)(jnp.asarray(pts), jnp.ones(3, bool))
+    assert int(fit.status) == STATUS_TOO_FEW_POINTS
+    assert all_finite(jax.tree_util.tree_map(np.asarray, fit))
 
 
 # ---------------------------------------------------------------- against OpenCV
@@ -240,92 +287,83 @@ def _projected_circles(rng, n, num_points):
     return np.stack(out)
 
 
-def test_fits_agree_with_opencv_on_projected_circles(x64):
-    rng = np.random.default_rng(3)
-    pts = _projected_circles(rng, 20, 64)
-    valid = jnp.ones(pts.shape[:2], bool)
-    for fn in (fit_ellipse_direct, fit_ellipse_fitzgibbon):
-        fits = jax.jit(jax.vmap(fn))(jnp.asarray(pts), valid)
-        assert np.all(np.asarray(fits.status) == STATUS_OK)
-        for i in range(len(pts)):
-            fit_i = jax.tree_util.tree_map(lambda leaf, i=i: leaf[i], fits)
-            for oracle in (cv2.fitEllipse, cv2.fitEllipseDirect):
-                ref = cv2_params(oracle(pts[i].astype(np.float32)))
-                assert_fit_matches(fit_i, *ref, 1e-3, 1e-4)
+@pytest.mark.parametrize("name", ["direct", "fitzgibbon"])
+def test_fits_agree_with_opencv_on_projected_circles(x64, name):
+    pts = _projected_circles(np.random.default_rng(3), 20, 60)
+    fits, _ = fit_batch(name, [all_valid(p) for p in pts])
+    for p, fit_i in zip(pts, fits, strict=True):
+        assert int(fit_i.status) == STATUS_OK
+        for oracle in (cv2.fitEllipse, cv2.fitEllipseDirect):
+            assert_fit_matches(fit_i, *cv2_params(oracle(p.astype(np.float32))), 1e-3, 1e-4)
 
 
 def test_fitzgibbon_matches_opencv_direct_on_noisy_arcs(x64):
     """Noisy short arcs: the ellipse-specific fit is cv2.fitEllipseDirect's problem."""
     rng = np.random.default_rng(4)
     centers, semis, angles = random_ellipses(rng, 30)
-    for c, s, a in zip(centers, semis, angles):
-        t = rng.uniform(0.0, 2.4, 15)
-        pts = ellipse_points(c, s, a, t) + rng.normal(0.0, 1.0, (15, 2))
-        pts = pts.astype(np.float32).astype(np.float64)
-        fit = fitzgibbon(jnp.asarray(pts), jnp.ones(15, bool))
-        assert int(fit.status) == STATUS_OK
-        ref = cv2_params(cv2.fitEllipseDirect(pts.astype(np.float32)))
+    t = rng.uniform(0.0, 2.4, (30, 15))
+    pts = ellipse_points(centers, semis, angles, t) + rng.normal(0.0, 1.0, (30, 15, 2))
+    pts = pts.astype(np.float32).astype(np.float64)
+    fits, _ = fit_batch("fitzgibbon", [all_valid(p) for p in pts])
+    for p, fit_i in zip(pts, fits, strict=True):
+        assert int(fit_i.status) == STATUS_OK
+        ref = cv2_params(cv2.fitEllipseDirect(p.astype(np.float32)))
         tol = 1e-4 * max(1.0, ref[1][0])  # OpenCV's own float rounding
-        assert_fit_matches(fit, *ref, tol, 1e-4)
+        assert_fit_matches(fit_i, *ref, tol, 1e-4)
 
 
 # ---------------------------------------------------------------- float32, gradients
 
 
-@pytest.mark.parametrize("fn", [fit_ellipse_direct, fit_ellipse_fitzgibbon])
-def test_float32_large_pixel_coordinates(fn):
+@pytest.mark.parametrize("name", ["direct", "fitzgibbon"])
+def test_float32_large_pixel_coordinates(name):
     """Hartley normalisation keeps float32 accurate at pixels ~1000-2000."""
     rng = np.random.default_rng(5)
-    centers, semis, angles = random_ellipses(rng, 32, (1000.0, 2000.0))
-    t = rng.uniform(0.0, 2 * np.pi, (32, 50))
-    pts = np.stack([ellipse_points(c, s, a, tt) for c, s, a, tt in zip(centers, semis, angles, t)])
-    fits = jax.jit(jax.vmap(fn))(jnp.asarray(pts, jnp.float32), jnp.ones((32, 50), bool))
-    assert fits.conic.dtype == jnp.float32
-    assert np.all(np.asarray(fits.status) == STATUS_OK)
-    for i in range(32):
-        fit_i = jax.tree_util.tree_map(lambda leaf, i=i: leaf[i], fits)
+    centers, semis, angles = random_ellipses(rng, B_PAD, (1000.0, 2000.0))
+    pts = ellipse_points(centers, semis, angles, rng.uniform(0.0, 2 * np.pi, (B_PAD, 50)))
+    fits, _ = fit_batch(name, [all_valid(p) for p in pts], jnp.float32)
+    for i, fit_i in enumerate(fits):
+        assert int(fit_i.status) == STATUS_OK
         # Inputs rounded to float32 carry ~1e-4 px of error already.
         assert_fit_matches(fit_i, centers[i], semis[i], angles[i], 2e-3, 2e-4)
 
 
 def test_float32_five_points_match_float64_of_same_inputs():
-    """The 5-point direct fit in float32 vs float64 on identical (float32) inputs."""
+    """The 5-point direct fit in float32 vs a float64 solve of identical (float32) inputs."""
     rng = np.random.default_rng(6)
-    centers, semis, angles = random_ellipses(rng, 32, (1000.0, 2000.0))
-    t = np.sort(rng.uniform(0.0, 4.0, (32, 5)), axis=1)
-    pts = np.stack([ellipse_points(c, s, a, tt) for c, s, a, tt in zip(centers, semis, angles, t)])
-    pts32 = pts.astype(np.float32)
-    fits = jax.jit(jax.vmap(fit_ellipse_direct))(jnp.asarray(pts32), jnp.ones((32, 5), bool))
-    for i in range(32):
-        if int(fits.status[i]) != STATUS_OK:
-            continue
-        ref = np_conic_params(paper_solve_np(pts32[i].astype(np.float64)))
-        fit_i = jax.tree_util.tree_map(lambda leaf, i=i: leaf[i], fits)
-        tol = 2e-5 * ref[1][0] * 100  # relative to the size; 5-point short arcs amplify
-        assert_fit_matches(fit_i, *ref, tol, 1e-2)
+    centers, semis, angles = random_ellipses(rng, B_PAD, (1000.0, 2000.0))
+    t = np.sort(rng.uniform(0.0, 4.0, (B_PAD, 5)), axis=1)
+    pts32 = ellipse_points(centers, semis, angles, t).astype(np.float32)
+    fits, _ = fit_batch("direct", [all_valid(p) for p in pts32], jnp.float32)
+    checked = 0
+    for p, fit_i in zip(pts32, fits, strict=True):
+        ref = np_conic_params(paper_solve_np(p.astype(np.float64)))
+        if int(fit_i.status) != STATUS_OK or ref[1][1] < 0.05 * ref[1][0]:
+            continue  # float32 cannot resolve such thin fits from 5 short-arc points
+        # 5 points on a short arc amplify the ~1e-4 px input rounding ~100x.
+        assert_fit_matches(fit_i, *ref, 2e-3 * ref[1][0], 1e-2)
+        checked += 1
+    assert checked >= 0.9 * B_PAD
 
 
-@pytest.mark.parametrize("fn", [fit_ellipse_direct, fit_ellipse_fitzgibbon])
-def test_gradients_match_finite_differences(x64, fn):
+@pytest.mark.parametrize("name", ["direct", "fitzgibbon"])
+def test_gradients_match_finite_differences(x64, name):
     rng = np.random.default_rng(7)
     t = rng.uniform(0.0, 3.0, 9)
     pts = ellipse_points([600.0, 400.0], [50.0, 20.0], 0.6, t) + rng.normal(0, 0.5, (9, 2))
-    valid = jnp.ones(9, bool)
-
-    def scalar(p):
-        e = fn(p, valid).ellipse
-        return jnp.sum(e.center_px * jnp.array([0.3, -0.7])) + jnp.sum(e.semi_axes_px) + e.angle_rad
-
-    p0 = jnp.asarray(pts)
-    grad = np.asarray(jax.jit(jax.grad(scalar))(p0))
-    scalar = jax.jit(scalar)
-    assert np.all(np.isfinite(grad))
+    sets = [all_valid(pts)]
+    _, grads = fit_batch(name, sets)
+    assert np.all(np.isfinite(grads))
+    assert np.all(grads[1:] == 0.0) and np.all(grads[0, 9:] == 0.0)  # padding: no gradient
+    px, valid = pad_batch(sets, jnp.float64)
     h = 1e-5
     for idx in [(0, 0), (3, 1), (8, 0)]:
-        dp = np.zeros_like(pts)
-        dp[idx] = h
-        fd = (scalar(p0 + dp) - scalar(p0 - dp)) / (2 * h)
-        np.testing.assert_allclose(grad[idx], float(fd), rtol=1e-5, atol=1e-7)
+        dp = np.zeros(px.shape)
+        dp[(0, *idx)] = h
+        plus = _compiled(name)(px + dp, valid)[0][0]
+        minus = _compiled(name)(px - dp, valid)[0][0]
+        fd = (plus - minus) / (2 * h)
+        np.testing.assert_allclose(grads[(0, *idx)], float(fd), rtol=1e-5, atol=1e-7)
 
 
 def test_bad_shapes_raise():

@@ -47,7 +47,7 @@ def test_colours_at_projected_points(size):
     ext[:3, 3] = [0.001, 0.0, 0.002]
     pose = _pose()
     image = np.full((size, size, 3), 60, dtype=np.uint8)
-    out = draw_overlay(image, pose, k, ext, RADIUS_M, ARC_RAD)
+    out = draw_overlay(image, pose, k, ext, RADIUS_M, ARC_RAD, color_order="bgr")
     assert out.shape == image.shape and out.dtype == np.uint8
     assert np.all(image == 60), "input must not be modified"
 
@@ -88,10 +88,12 @@ def test_rgb_order_and_detections_and_label():
     k = _k(size)
     pose = _pose(q=(0.0, 0.0, 0.0))
     image = np.full((size, size, 3), 40, dtype=np.uint8)
-    out = draw_overlay(image, pose, k, np.eye(4), RADIUS_M, ARC_RAD, color_order="rgb")
+    out = draw_overlay(image, pose, k, np.eye(4), RADIUS_M, ARC_RAD)  # RGB by default
     tail, _ = _cv_points(pose, k, np.eye(4), np.array([0.0]))
     u, v = np.round(tail[0]).astype(int)
     assert _is(out[v, u], 0), out[v, u]  # red is channel 0 in RGB
+    bgr = draw_overlay(image, pose, k, np.eye(4), RADIUS_M, ARC_RAD, color_order="bgr")
+    assert _is(bgr[v, u], 2), bgr[v, u]
 
     det = {
         "tail": np.array([30.0, 30.0]),
@@ -101,7 +103,9 @@ def test_rgb_order_and_detections_and_label():
         "body": np.array([[60.0, 200.0], [100.0, 220.0]]),
         "body_valid": np.array([True, False]),
     }
-    out = draw_overlay(image, pose, k, np.eye(4), RADIUS_M, ARC_RAD, detections=det, label="t=3")
+    out = draw_overlay(
+        image, pose, k, np.eye(4), RADIUS_M, ARC_RAD, detections=det, label="t=3", color_order="bgr"
+    )
 
     def yellowish(p):
         return p[1] > 120 and p[2] > 120 and p[0] < 90
@@ -159,10 +163,7 @@ def _sequence_and_result(num_frames=6, size=64, seed=0):
     gt[:, 0] += np.linspace(0, 0.004, num_frames)
     est = gt + rng.normal(scale=[5e-4] * 3 + [0.02] * 3, size=gt.shape)
     tails = np.stack(
-        [
-            np.stack([project_needle(p, k, e, RADIUS_M, ARC_RAD)["tail"] for e in ext])
-            for p in gt
-        ]
+        [np.stack([project_needle(p, k, e, RADIUS_M, ARC_RAD)["tail"] for e in ext]) for p in gt]
     )
     seq = Sequence(
         intrinsics=np.stack([k, k]),

@@ -126,7 +126,9 @@ def circle_from_conic(
     return normals, centers, ok
 
 
-def _back_project(px: Array, intrinsics: Array, normal: Array, center: Array) -> tuple[Array, Array]:
+def _back_project(
+    px: Array, intrinsics: Array, normal: Array, center: Array
+) -> tuple[Array, Array]:
     """Intersection of the ray through ``px`` with the plane (normal, centre)."""
     m = camera.normalized_from_pixel(px, intrinsics)
     ray = jnp.concatenate([m, jnp.ones((1,), px.dtype)])
@@ -135,6 +137,32 @@ def _back_project(px: Array, intrinsics: Array, normal: Array, center: Array) ->
     point = ray * ((normal @ center) / jnp.where(ok, denom, 1.0))
     ok = ok & (point[2] > 0.0)
     return point, ok
+
+
+def _clamped_arc_residual2(
+    px: Array, rotation: Array, center: Array, radius_m: Array, arc_rad: Array, intrinsics: Array
+) -> Array:
+    """Squared px residual of (M, 2) pixels to the arc, via the needle plane.
+
+    Each pixel is back-projected onto the candidate's plane, its needle-frame angle
+    clamped to ``[0, arc]`` (nearest end) and reprojected.  Exact (zero) for pixels on
+    the arc, large for pixels on the unseen part of the circle.  Pixels whose ray misses
+    the plane contribute 0 (no evidence).  Cheap (no search); used for the side choice.
+    """
+    normal = rotation[:, 2]
+    points, ok = jax.vmap(_back_project, in_axes=(0, None, None, None))(
+        px, intrinsics, normal, center
+    )
+    local = (points - center) @ rotation  # needle frame
+    r2 = local[:, 0] ** 2 + local[:, 1] ** 2
+    ok = ok & (r2 > _eps(px) * radius_m * radius_m)
+    phi = jnp.arctan2(jnp.where(ok, local[:, 1], 0.0), jnp.where(ok, local[:, 0], 1.0))
+    phi = jnp.where(phi < 0.0, phi + 2.0 * jnp.pi, phi)
+    nearer_tip = (phi - arc_rad) < (2.0 * jnp.pi - phi)
+    phi = jnp.where(phi <= arc_rad, phi, jnp.where(nearer_tip, arc_rad, 0.0))
+    pred, in_front = camera.project(needle_points(radius_m, phi) @ rotation.T + center, intrinsics)
+    res2 = jnp.sum((pred - px) ** 2, axis=-1)
+    return jnp.where(ok & in_front, res2, 0.0)
 
 
 def _project_one(point_cam: Array, intrinsics: Array) -> tuple[Array, Array]:
@@ -227,8 +255,8 @@ def needle_pose_candidates(
             tip_res = jnp.sum((tip_pred - tip_px) ** 2)
             cost = jnp.where(tip_valid & tip_front, tip_res, 0.0)
             if body_px is not None:
-                dist = arc_distance_px(rot, center, radius_m, arc_rad, intrinsics, body_px)
-                cost = cost + jnp.sum(jnp.where(body_valid, dist * dist, 0.0))
+                res2 = _clamped_arc_residual2(body_px, rot, center, radius_m, arc_rad, intrinsics)
+                cost = cost + jnp.sum(jnp.where(body_valid, res2, 0.0))
             return cost
 
         rot_plus = rotation(jnp.ones((), dtype))
@@ -386,8 +414,19 @@ def pose_candidates_from_frame(
             _candidate_cost,
             in_axes=(None, None, 0, 0, None, None, 0, 0, 0, 0, 0, 0, None),
         )(
-            rot, ctr, intrinsics, extrinsics, radius_m, arc_rad, tail_px, tail_valid,
-            tip_px, tip_valid, body_px, body_valid, body_cost,
+            rot,
+            ctr,
+            intrinsics,
+            extrinsics,
+            radius_m,
+            arc_rad,
+            tail_px,
+            tail_valid,
+            tip_px,
+            tip_valid,
+            body_px,
+            body_valid,
+            body_cost,
         )
         return jnp.sum(costs)
 
@@ -421,8 +460,18 @@ def best_pose_from_frame(
       ok: () bool, True when at least one candidate is ok.
     """
     poses, score, ok = pose_candidates_from_frame(
-        intrinsics, extrinsics, radius_m, arc_rad, tail_px, tail_valid, tip_px, tip_valid,
-        body_px, body_valid, fit=fit, body_cost=body_cost,
+        intrinsics,
+        extrinsics,
+        radius_m,
+        arc_rad,
+        tail_px,
+        tail_valid,
+        tip_px,
+        tip_valid,
+        body_px,
+        body_valid,
+        fit=fit,
+        body_cost=body_cost,
     )
     best = jnp.argmin(score)
     return poses[best], ok[best]

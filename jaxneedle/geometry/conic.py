@@ -54,16 +54,37 @@ def circle_conic_normalized(
     Uses the adjugate of ``M = [r1 r2 t]`` (rows ``r2 x t``, ``t x r1``, ``r3``), so no
     inverse is formed and the result is safe to differentiate.
     """
-    r1 = rotation_cam_needle[:, 0]
-    r2 = rotation_cam_needle[:, 1]
-    r3 = rotation_cam_needle[:, 2]
-    t = center_cam_m
-    row1 = jnp.cross(r2, t)
-    row2 = jnp.cross(t, r1)
-    conic = (
-        jnp.outer(row1, row1) + jnp.outer(row2, row2) - (radius_m * radius_m) * jnp.outer(r3, r3)
+    # Entry by entry (the 6 distinct ones), so that under vmap XLA fuses it all.
+    r = rotation_cam_needle
+    r1 = [r[0, 0], r[1, 0], r[2, 0]]
+    r2 = [r[0, 1], r[1, 1], r[2, 1]]
+    r3 = [r[0, 2], r[1, 2], r[2, 2]]
+    t = [center_cam_m[0], center_cam_m[1], center_cam_m[2]]
+    row1 = [r2[1] * t[2] - r2[2] * t[1], r2[2] * t[0] - r2[0] * t[2], r2[0] * t[1] - r2[1] * t[0]]
+    row2 = [t[1] * r1[2] - t[2] * r1[1], t[2] * r1[0] - t[0] * r1[2], t[0] * r1[1] - t[1] * r1[0]]
+    rr = radius_m * radius_m
+    c = {
+        (i, j): row1[i] * row1[j] + row2[i] * row2[j] - rr * (r3[i] * r3[j])
+        for i in range(3)
+        for j in range(i, 3)
+    }
+    # normalize_conic, written out: unit Frobenius norm, C[0,0] + C[1,1] >= 0.
+    sq = (
+        c[0, 0] ** 2
+        + c[1, 1] ** 2
+        + c[2, 2] ** 2
+        + 2.0 * (c[0, 1] ** 2 + c[0, 2] ** 2 + c[1, 2] ** 2)
     )
-    return normalize_conic(conic)
+    eps = _eps(c[0, 0])
+    scale = jnp.where(c[0, 0] + c[1, 1] >= 0.0, 1.0, -1.0) / jnp.sqrt(jnp.maximum(sq, eps**2))
+    e = {k: v * scale for k, v in c.items()}
+    return jnp.stack(
+        [
+            jnp.stack([e[0, 0], e[0, 1], e[0, 2]]),
+            jnp.stack([e[0, 1], e[1, 1], e[1, 2]]),
+            jnp.stack([e[0, 2], e[1, 2], e[2, 2]]),
+        ]
+    )
 
 
 def pixel_conic(conic_normalized: Array, intrinsics: Array) -> Array:
@@ -156,10 +177,14 @@ def sampson_distance_normalized(
     Numerically preferable to :func:`sampson_distance` in float32 for HD images: the
     quadratic terms stay O(1).  ``grad_px = A^T grad_m`` with ``A = d m / d u``.
     """
-    m = jnp.concatenate([point_normalized, jnp.ones((1,), point_normalized.dtype)])
-    cm = conic_normalized @ m
-    f = m @ cm
-    gm = 2.0 * cm[:2]
+    # C m with m = (x, y, 1), written out (batched tiny dots are slow on the CPU).
+    x, y = point_normalized[0], point_normalized[1]
+    c = conic_normalized
+    cm0 = c[0, 0] * x + c[0, 1] * y + c[0, 2]
+    cm1 = c[1, 0] * x + c[1, 1] * y + c[1, 2]
+    cm2 = c[2, 0] * x + c[2, 1] * y + c[2, 2]
+    f = x * cm0 + y * cm1 + cm2
+    gm = (2.0 * cm0, 2.0 * cm1)
     fx, s, fy = intrinsics[0, 0], intrinsics[0, 1], intrinsics[1, 1]
     # m_x = (u - cx - s m_y) / fx, m_y = (v - cy) / fy  =>  A = [[1/fx, -s/(fx fy)], [0, 1/fy]]
     gu = gm[0] / fx

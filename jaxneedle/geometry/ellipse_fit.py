@@ -165,17 +165,13 @@ def _finish(
     ellipse = Ellipse(
         center_px=jnp.where(ok, jnp.where(finite, center, 0.0), default_ellipse.center_px),
         semi_axes_px=jnp.where(ok, jnp.where(finite, axes, 1.0), default_ellipse.semi_axes_px),
-        angle_rad=jnp.where(
-            ok, jnp.where(finite, ell_n.angle_rad, 0.0), default_ellipse.angle_rad
-        ),
+        angle_rad=jnp.where(ok, jnp.where(finite, ell_n.angle_rad, 0.0), default_ellipse.angle_rad),
     )
     conic = jnp.where(ok, jnp.where(finite, conic_px, 0.0), default_conic)
     return EllipseFit(conic=conic, ellipse=ellipse, status=status)
 
 
-def fit_ellipse_direct(
-    px: Array, valid: Array, constant_at: str = "centroid"
-) -> EllipseFit:
+def fit_ellipse_direct(px: Array, valid: Array, constant_at: str = "centroid") -> EllipseFit:
     """The paper's direct least-squares conic fit with the constant term fixed to 1.
 
     Solves ``a x^2 + 2b xy + c y^2 + 2d x + 2e y + 1 = 0`` for the valid points: the
@@ -253,10 +249,20 @@ def fit_ellipse_direct(
     z = jax.scipy.linalg.solve_triangular(r_mat, qtb, lower=False)
     theta = theta0 + basis @ z
     a, b, c, d, e, f = theta
-    conic_n = jnp.stack(
-        [jnp.stack([a, b, d]), jnp.stack([b, c, e]), jnp.stack([d, e, f])]
-    )
+    conic_n = jnp.stack([jnp.stack([a, b, d]), jnp.stack([b, c, e]), jnp.stack([d, e, f])])
     return _finish(conic_n, mean, scale, px, weight, ~well_posed)
+
+
+def _adjugate_and_det(m: Array) -> tuple[Array, Array]:
+    """Adjugate and determinant of a 3x3 matrix in closed form (no LU, cheap to compile)."""
+    cof = jnp.stack(
+        [
+            jnp.cross(m[1], m[2]),
+            jnp.cross(m[2], m[0]),
+            jnp.cross(m[0], m[1]),
+        ]
+    )  # rows are the cofactor rows of m
+    return cof.T, m[0] @ cof[0]
 
 
 def _largest_real_root(t1: Array, t2: Array, t3: Array) -> Array:
@@ -317,10 +323,9 @@ def fit_ellipse_fitzgibbon(px: Array, valid: Array) -> EllipseFit:
     s2 = wd1.T @ d2 / count_safe
     s3 = (weight[:, None] * d2).T @ d2 / count_safe
     # S3 is the (normalised) scatter of (x, y, 1): singular iff the points are collinear.
-    det_s3 = jnp.linalg.det(s3)
+    adj_s3, det_s3 = _adjugate_and_det(s3)
     ok_s3 = det_s3 > 1e3 * eps
-    s3_safe = jnp.where(ok_s3, s3, jnp.eye(3, dtype=dtype))
-    t_mat = -jnp.linalg.solve(s3_safe, s2.T)  # (3, 3): linear part = T a
+    t_mat = -(adj_s3 @ s2.T) / jnp.where(ok_s3, det_s3, 1.0)  # (3, 3): linear part = T a
     m_mat = s1 + s2 @ t_mat
     m_mat = 0.5 * (m_mat + m_mat.T)
     tr_m = jnp.trace(m_mat)
@@ -331,7 +336,7 @@ def fit_ellipse_fitzgibbon(px: Array, valid: Array) -> EllipseFit:
     n_mat = jnp.stack([0.5 * m_mat[2], -m_mat[1], 0.5 * m_mat[0]])
     t1 = jnp.trace(n_mat)
     t2 = 0.5 * (t1 * t1 - jnp.trace(n_mat @ n_mat))
-    t3 = jnp.linalg.det(n_mat)
+    t3 = _adjugate_and_det(n_mat)[1]
     lam = _largest_real_root(t1, t2, t3)
     pencil = m_mat - lam * c1
     crosses = jnp.stack(
@@ -346,7 +351,9 @@ def fit_ellipse_fitzgibbon(px: Array, valid: Array) -> EllipseFit:
     a1 = crosses[best]
     n2 = norms2[best]
     ok_vec = n2 > eps * eps
-    a1 = jnp.where(ok_vec, a1 / jnp.sqrt(jnp.where(ok_vec, n2, 1.0)), jnp.array([1.0, 0.0, 1.0], dtype))
+    a1 = jnp.where(
+        ok_vec, a1 / jnp.sqrt(jnp.where(ok_vec, n2, 1.0)), jnp.array([1.0, 0.0, 1.0], dtype)
+    )
     a2 = t_mat @ a1
     big_a, big_b, big_c = a1
     big_d, big_e, big_f = a2

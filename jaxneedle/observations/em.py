@@ -38,9 +38,16 @@ def em_log_likelihood(
     robust: bool = False,
 ) -> Array:
     """Sum of the EM log-likelihoods of the valid points ((C, K) normalised coords)."""
-    d = sampson_distances(view, points_normalized, scene)
-    ll = densities.gaussian_1d(d, params.sigma_px[:, None])
-    if robust:
-        log_len = 0.5 * jnp.log(jnp.sum(scene.image_size**2, axis=-1))
-        ll = densities.with_outliers(ll, params.outlier_prob, -log_len[:, None])
-    return jnp.sum(jnp.where(valid, ll, 0.0))
+    # A Python loop over the (static) cameras and points and a Python sum: under vmap
+    # over particles this stays elementwise on (N,) arrays, which XLA fuses.
+    total = jnp.zeros((), view.conic_normalized.dtype)
+    log_len = 0.5 * jnp.log(jnp.sum(scene.image_size**2, axis=-1))
+    for c in range(points_normalized.shape[0]):
+        con, k = view.conic_normalized[c], scene.intrinsics[c]
+        for j in range(points_normalized.shape[1]):
+            d = conic.sampson_distance_normalized(con, points_normalized[c, j], k)
+            ll = densities.gaussian_1d(d, params.sigma_px[c])
+            if robust:
+                ll = densities.with_outliers(ll, params.outlier_prob, -log_len[c])
+            total = total + jnp.where(valid[c, j], ll, 0.0)
+    return total

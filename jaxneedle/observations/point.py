@@ -24,8 +24,12 @@ def point_log_likelihood(
       predicted_px, observed_px: (C, 2).  valid: (C,) bool.
       robust: mix in a uniform outlier density over the image.
     """
-    ll = densities.gaussian_2d(observed_px - predicted_px, params.sigma_px)
-    if robust:
-        log_area = jnp.log(scene.image_size[:, 0] * scene.image_size[:, 1])
-        ll = densities.with_outliers(ll, params.outlier_prob, -log_area)
-    return jnp.sum(jnp.where(valid, ll, 0.0))
+    # Per camera and summed in Python: elementwise under vmap (see em.py).
+    total = jnp.zeros((), predicted_px.dtype)
+    log_area = jnp.log(scene.image_size[:, 0] * scene.image_size[:, 1])
+    for c in range(predicted_px.shape[0]):
+        ll = densities.gaussian_2d(observed_px[c] - predicted_px[c], params.sigma_px[c])
+        if robust:
+            ll = densities.with_outliers(ll, params.outlier_prob, -log_area[c])
+        total = total + jnp.where(valid[c], ll, 0.0)
+    return total

@@ -1,0 +1,226 @@
+"""The particle filter: resampling, estimates, convergence, compilation, bad frames."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxneedle as jn
+from jaxneedle import api, metrics, resampling
+from jaxneedle import estimate as estimate_lib
+from jaxneedle import filter as pf
+from jaxneedle.geometry import so3
+from jaxneedle.simulator import Faults, simulate
+
+# ----------------------------------------------------------------------------- resampling
+
+
+@pytest.mark.parametrize("name", ["stratified", "systematic"])
+def test_offspring_counts_unbiased(name):
+    """Mean offspring count of particle i over seeds equals N w_i within 4 sigma."""
+    n, seeds = 50, 4000
+    rng = np.random.default_rng(0)
+    logw = rng.normal(size=n).astype(np.float32) * 1.5
+    w = np.exp(logw - logw.max())
+    w /= w.sum()
+    fn = resampling.get_resampler(name)
+    keys = jax.random.split(jax.random.key(1), seeds)
+    idx = np.asarray(jax.vmap(lambda k: fn(k, jnp.asarray(logw)))(keys))
+    counts = np.stack([np.bincount(row, minlength=n) for row in idx])
+    mean = counts.mean(axis=0)
+    # Per-draw count variance is at most N w (1 - N w) + 1/4 for these schemes; use the
+    # empirical std, floored, for the bound.
+    std = np.maximum(counts.std(axis=0), 0.5) / np.sqrt(seeds)
+    assert np.all(np.abs(mean - n * w) <= 4 * std + 1e-3), np.max(np.abs(mean - n * w) / std)
+
+
+@pytest.mark.parametrize("name", ["stratified", "systematic"])
+def test_resampling_edge_cases(name):
+    fn = resampling.get_resampler(name)
+    key = jax.random.key(0)
+    n = 1000
+    # All weight on one particle.
+    lw = jnp.full((n,), -jnp.inf).at[17].set(0.0)
+    assert np.all(np.asarray(fn(key, lw)) == 17)
+    # All weight on the LAST particle: float32 cumsum shortfall must not index past the end.
+    lw = jnp.full((n,), -jnp.inf).at[n - 1].set(0.0)
+    assert np.all(np.asarray(fn(key, lw)) == n - 1)
+    # Many tiny float32 weights whose cumsum falls short of 1.
+    lw = jnp.log(jnp.full((n,), 1.0 / n, jnp.float32) * 0.999)
+    idx = np.asarray(fn(key, lw))
+    assert idx.min() >= 0 and idx.max() <= n - 1
+    # NaN and -inf log-weights are never selected; all -inf means uniform.
+    lw = jnp.zeros(n).at[:500].set(jnp.nan).at[500:900].set(-jnp.inf)
+    idx = np.asarray(fn(key, lw))
+    assert idx.min() >= 900
+    idx = np.asarray(fn(key, jnp.full((n,), -jnp.inf)))
+    assert len(np.unique(idx)) == n  # uniform weights: stratified/systematic keep all
+
+
+def test_ess_from_log_weights():
+    assert float(resampling.ess(jnp.zeros(100))) == pytest.approx(100.0, rel=1e-5)
+    lw = jnp.full((100,), -jnp.inf).at[3].set(5.0)
+    assert float(resampling.ess(lw)) == pytest.approx(1.0, rel=1e-5)
+    w = np.array([0.5, 0.25, 0.25])
+    assert float(resampling.ess(jnp.log(jnp.asarray(w)) + 7.0)) == pytest.approx(
+        1.0 / np.sum(w**2), rel=1e-5
+    )
+
+
+# ----------------------------------------------------------------------------- estimate
+
+
+def _quat(omega):
+    return so3.quat_from_axis_angle(jnp.asarray(omega, jnp.float32))
+
+
+def test_markley_mean_symmetric_cloud_sign_and_pi():
+    centre = np.array([0.3, -1.2, 0.5])
+    q0 = _quat(centre)
+    offsets = 0.2 * np.concatenate([np.eye(3), -np.eye(3)])
+    qs = jnp.stack([so3.quat_multiply(_quat(d), q0) for d in offsets])
+    signs = jnp.asarray([1, -1, 1, -1, -1, 1], jnp.float32)[:, None]
+    m = so3.markley_mean(qs * signs, jnp.ones(6))
+    assert float(so3.angle_between(m, q0)) < 1e-5
+    # Near pi: rotations of angle pi - 0.05 and about the same axis at -(pi - 0.05) + ...
+    axis = np.array([0.0, 0.0, 1.0])
+    a = _quat(axis * (np.pi - 0.05))
+    b = _quat(-axis * (np.pi - 0.05))  # = rotation by pi + 0.05: mean is the rotation by pi
+    m = so3.markley_mean(jnp.stack([a, b]), jnp.ones(2))
+    assert float(so3.angle_between(m, _quat(axis * np.pi))) < 1e-4
+
+
+def test_estimate_dominant_mode_not_average():
+    """Two clouds 60 deg apart: the estimate is the heavier one and mode_weight its mass."""
+    rng = np.random.default_rng(0)
+    n = 400
+    mode_a = np.array([0.0, 0.0, 0.0])
+    mode_b = np.array([np.pi / 3, 0.0, 0.0])
+    qs, pos, lw = [], [], []
+    for i in range(n):
+        base = mode_a if i < 300 else mode_b
+        qs.append(so3.quat_multiply(_quat(rng.normal(size=3) * 0.01), _quat(base)))
+        pos.append(rng.normal(size=3) * 1e-4)
+        lw.append(0.0)
+    est = estimate_lib.weighted_estimate(
+        jnp.asarray(np.array(pos), jnp.float32), jnp.stack(qs), jnp.asarray(lw, jnp.float32)
+    )
+    assert bool(est.bimodal)
+    assert float(est.mode_weight) == pytest.approx(0.75, abs=1e-3)
+    err = so3.angle_between(so3.quat_from_axis_angle(est.pose[3:]), _quat(mode_a))
+    assert float(err) < np.radians(1.0)
+    # Unimodal cloud: everything is averaged, mode_weight 1.
+    est1 = estimate_lib.weighted_estimate(
+        jnp.asarray(np.array(pos[:300]), jnp.float32), jnp.stack(qs[:300]), jnp.zeros(300)
+    )
+    assert not bool(est1.bimodal)
+    assert float(est1.mode_weight) == 1.0
+    # The covariance of the unimodal cloud matches its sample covariance.
+    sd = np.sqrt(np.diag(np.asarray(est1.pose_cov)))
+    assert np.allclose(sd[3:], 0.01, rtol=0.25) and np.allclose(sd[:3], 1e-4, rtol=0.25)
+
+
+# ----------------------------------------------------------------------------- convergence
+
+
+def test_static_stereo_convergence_40_seeds():
+    """Issue 3: 2pt+em, N=2000, sigma 1 px, static stereo paper scene, 30 frames:
+    position < 1 mm and rotation < 3 deg at the end in >= 95% of 40 seeds."""
+    sims = [
+        simulate(scene="paper", motion="static", num_frames=30, sigma_px=1.0, seed=100 + i)
+        for i in range(40)
+    ]
+    results = jn.track_batch([s.sequence for s in sims], model="2pt+em", num_particles=2000)
+    ok = []
+    for s, r in zip(sims, results):
+        e = metrics.pose_errors(r.pose, s.sequence.gt_pose)
+        ok.append(e["position_mm"][-1] < 1.0 and e["rotation_deg"][-1] < 3.0)
+        assert np.all(np.isfinite(r.pose)) and np.all(np.isfinite(r.pose_cov))
+    assert np.mean(ok) >= 0.95, f"converged in {np.mean(ok):.0%} of 40 seeds"
+
+
+# ----------------------------------------------------------------------------- compilation
+
+
+def test_no_recompile_for_other_lengths_and_seeds():
+    a = simulate(scene="paper", motion="moving", num_frames=12, seed=1, include_init_pose=True)
+    b = simulate(scene="paper", motion="moving", num_frames=19, seed=2, include_init_pose=True)
+    api.track(a.sequence, num_particles=64, chunk_size=8)
+    before = api.compile_count()
+    api.track(b.sequence, num_particles=64, chunk_size=8, seed=5)
+    api.track(a.sequence, num_particles=64, chunk_size=8, seed=6, pixel_sigma=2.0)
+    assert api.compile_count() == before
+
+
+def test_tracker_update_does_not_retrace():
+    sim = simulate(scene="paper", motion="moving", num_frames=6, seed=3, include_init_pose=True)
+    seq = sim.sequence
+    tracker = jn.Tracker(seq, num_particles=64, init_pose=seq.init_pose)
+
+    def det(t):
+        return dict(
+            tail=seq.tail[t], tail_valid=seq.tail_valid[t], tip=seq.tip[t],
+            tip_valid=seq.tip_valid[t], body=seq.body[t], body_valid=seq.body_valid[t],
+        )
+
+    tracker.update(det(0), seq.actions[0])
+    size = api._step._cache_size()
+    for t in range(1, 6):
+        est = tracker.update(det(t), seq.actions[t])
+        assert np.all(np.isfinite(est.pose))
+    assert api._step._cache_size() == size
+
+
+# ----------------------------------------------------------------------------- bad frames
+
+
+def test_nan_empty_and_outlier_frames_stay_finite():
+    sim = simulate(
+        scene="paper", motion="moving", num_frames=30, seed=4,
+        faults=Faults(outlier_rate=0.1, missing_frames=((10, 14),)),
+    )
+    seq = sim.sequence
+    tail = seq.tail.copy()
+    tail[5, 0] = np.nan  # a detector writing NaN for a missed point
+    body = seq.body.copy()
+    body[6, :, 1] = np.inf
+    seq = seq._replace(tail=tail, body=body)
+    for model in ("2pt+em", "robust", "1pt+ep"):
+        r = jn.track(seq, model=model, num_particles=300)
+        assert np.all(np.isfinite(r.pose)), model
+        assert np.all(np.isfinite(r.pose_cov)), model
+        assert np.all(r.status[10:14] & pf.STATUS_NO_DETECTIONS)
+
+
+def test_weight_collapse_rejected_without_nan():
+    sim = simulate(scene="paper", motion="static", num_frames=2, seed=5, include_init_pose=True)
+    seq = sim.sequence
+    opts = api.make_options(2, "2pt+em", 128, 0)
+    scene = api.scene_from_sequence(seq)
+    frames = api.frames_from_sequence(seq)
+    prior = api.initial_prior(seq, scene, frames, opts)
+    state = pf.init(jax.random.key(0), prior, opts.config)
+    frame = api.frame_at(frames, 0)
+    # Detections 10^4 px away from every particle: every log-likelihood underflows.
+    frame = frame._replace(tail_px=frame.tail_px + 1e4, tip_px=frame.tip_px - 1e4)
+    bad_params = opts.params._replace(obs=opts.params.obs._replace(sigma_px=jnp.full(2, 1e-3)))
+    new, info = pf.step(state, frame, scene, bad_params, opts.config)
+    assert int(info.status) & pf.STATUS_WEIGHT_COLLAPSE
+    assert np.all(np.isfinite(np.asarray(info.pose)))
+    assert np.all(np.isfinite(np.asarray(new.log_weight)))
+
+
+def test_bad_options_rejected_before_tracing():
+    sim = simulate(scene="paper", num_frames=2, seed=0, include_init_pose=True)
+    for kwargs, field in [
+        ({"model": "nope"}, "model"),
+        ({"num_particles": 0}, "num_particles"),
+        ({"pixel_sigma": -1.0}, "pixel_sigma"),
+        ({"motion_std": (1.0,)}, "motion_std"),
+        ({"resampling": "multinomialx"}, "resampling"),
+        ({"ess_threshold": 2.0}, "ess_threshold"),
+    ]:
+        with pytest.raises(ValueError, match=field):
+            jn.track(sim.sequence, **kwargs)

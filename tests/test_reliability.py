@@ -1,0 +1,594 @@
+"""Reliability: faults inside sequences, weight collapse, track loss and recovery,
+long runs, determinism, atomic results and pickle-free loading.
+
+Every filter run here shares a few compiled configurations (N = 200, T = 60, the
+paper's stereo rig, ``robust`` and ``2pt+em``) to keep the module fast.
+"""
+
+from __future__ import annotations
+
+import ast
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxneedle import api, contract
+from jaxneedle import filter as pf
+from jaxneedle.metrics import pose_errors
+from jaxneedle.simulator import Faults, simulate
+from jaxneedle.types import Frame
+
+ROOT = Path(__file__).resolve().parents[1]
+N = 200
+T = 60
+JUMP = 20
+CHUNK = 64
+BIG_JUMP = (4e-3, 0.0, 0.0, 0.0, 0.0, 0.5)
+
+FAULTS = {
+    "missing": Faults(missing_frames=((15, 22), (40, 43))),
+    "outliers": Faults(outlier_rate=0.3),
+    "swap": Faults(swap_tail_tip=(20, 30)),
+    # A regrasp: 4 mm and 0.5 rad in the gripper frame (the default jump, 1.5 mm and
+    # 0.25 rad, is absorbed by the filter without losing the track).
+    "jump": Faults(jump_frame=JUMP, jump_pose=BIG_JUMP),
+    "bias": Faults(action_bias=(2e-5, -1e-5, 0.0, 0.0, 2e-4, 0.0)),
+}
+
+
+def _sim(faults=None, seed=1, motion="moving", num_frames=T):
+    return simulate(
+        "paper",
+        motion=motion,
+        num_frames=num_frames,
+        sigma_px=1.0,
+        seed=seed,
+        faults=faults,
+        include_init_pose=True,
+    )
+
+
+def _track(seq, model="robust", reinit_after=3, seed=0):
+    return api.track(
+        seq, model=model, num_particles=N, seed=seed, chunk_size=CHUNK, reinit_after=reinit_after
+    )
+
+
+def _recovery_frames(err_mm: np.ndarray, start: int, threshold_mm: float = 2.0) -> int:
+    """Frames after ``start`` until the error is under ``threshold_mm`` for good
+    (len - start when it never is)."""
+    bad = np.flatnonzero(err_mm[start:] >= threshold_mm)
+    return 0 if bad.size == 0 else int(bad[-1] + 1)
+
+
+def _assert_finite_result(r) -> None:
+    assert np.all(np.isfinite(r.pose)), "NaN/inf pose"
+    assert np.all(np.isfinite(r.pose_cov)), "NaN/inf pose_cov"
+    assert np.all(np.isfinite(r.ess)) and np.all(np.isfinite(r.log_evidence))
+    assert np.all((r.mode_weight >= 0) & (r.mode_weight <= 1 + 1e-6))
+    assert np.all((r.ess >= 1 - 1e-3) & (r.ess <= N * (1 + 1e-5)))
+    sym = np.abs(r.pose_cov - np.swapaxes(r.pose_cov, 1, 2)).max()
+    assert sym <= 1e-6 * max(1.0, np.abs(r.pose_cov).max())
+    # Positive semi-definite (float32 round-off allowed).
+    eig = np.linalg.eigvalsh(0.5 * (r.pose_cov + np.swapaxes(r.pose_cov, 1, 2)))
+    assert np.all(eig >= -1e-6 * np.maximum(eig.max(axis=1, keepdims=True), 1e-30))
+
+
+# --------------------------------------------------------------------------- faults
+
+
+@pytest.fixture(scope="module")
+def fault_runs():
+    out = {}
+    for name, faults in FAULTS.items():
+        sim = _sim(faults)
+        out[name] = (sim, _track(sim.sequence))
+    return out
+
+
+@pytest.mark.parametrize("name", sorted(FAULTS))
+def test_faults_never_produce_nan(fault_runs, name):
+    _, r = fault_runs[name]
+    _assert_finite_result(r)
+
+
+def test_missing_frames_are_prediction_only_and_widen_the_covariance(fault_runs):
+    sim, r = fault_runs["missing"]
+    missing = np.zeros(T, bool)
+    missing[15:22] = missing[40:43] = True
+    no_det = (r.status & pf.STATUS_NO_DETECTIONS) > 0
+    np.testing.assert_array_equal(no_det, missing)
+    assert not np.any(r.status[missing] & pf.STATUS_INCONSISTENT)
+    # Prediction only: the position variance grows monotonically through the burst,
+    # by about the motion noise per frame (1e-4 m std -> 1e-8 m^2 per axis and frame).
+    var = np.trace(r.pose_cov[:, :3, :3], axis1=1, axis2=2)
+    burst = var[15:22]
+    assert np.all(np.diff(burst) > 0)
+    assert burst[-1] > 3.0 * var[14]
+    # ... and the estimate is back within 2 mm a few frames after the burst.
+    err = pose_errors(r.pose, sim.sequence.gt_pose)["position_mm"]
+    assert _recovery_frames(err, 22) <= 5
+
+
+def test_outliers_are_absorbed_by_the_robust_model(fault_runs):
+    sim, r = fault_runs["outliers"]
+    err = pose_errors(r.pose, sim.sequence.gt_pose)
+    assert np.median(err["position_mm"][10:]) < 2.0
+    assert np.median(err["rotation_deg"][10:]) < 5.0
+
+
+def test_swap_and_bias_stay_on_track(fault_runs):
+    for name in ("swap", "bias"):
+        sim, r = fault_runs[name]
+        err = pose_errors(r.pose, sim.sequence.gt_pose)["position_mm"]
+        assert np.median(err[-20:]) < 2.0, name
+
+
+# --------------------------------------------------------------------------- consistency
+
+
+@pytest.fixture(scope="module")
+def clean_runs():
+    runs = []
+    for seed, motion in ((1, "moving"), (2, "static"), (3, "moving")):
+        sim = _sim(None, seed=seed, motion=motion)
+        runs.append((sim, _track(sim.sequence)))
+    return runs
+
+
+_ref_batched = jax.jit(
+    jax.vmap(pf.reference_log_likelihood, in_axes=(0, None, None, None)), static_argnums=3
+)
+
+
+def _deficits(seq, r, model="robust"):
+    opts = api.make_options(seq.num_cameras, model, N)
+    frames = api.frames_from_sequence(seq)
+    ref = np.asarray(
+        _ref_batched(frames, api.scene_from_sequence(seq), opts.params.obs, opts.config.model)
+    )
+    nobs = seq.tail_valid.sum(1) + seq.tip_valid.sum(1) + seq.body_valid.sum((1, 2))
+    return np.asarray(pf.evidence_deficit(r.log_evidence, ref, nobs))
+
+
+def test_consistency_flag_is_quiet_on_clean_runs(clean_runs):
+    flagged = sum(int(np.count_nonzero(r.status & pf.STATUS_INCONSISTENT)) for _, r in clean_runs)
+    assert flagged == 0
+    reinit = sum(int(np.count_nonzero(r.status & pf.STATUS_REINITIALISED)) for _, r in clean_runs)
+    assert reinit == 0
+    deficits = np.concatenate([_deficits(sim.sequence, r) for sim, r in clean_runs])
+    # Calibration margin: clean frames sit far below the threshold.
+    assert np.quantile(deficits, 0.99) < 0.5 * pf.FilterConfig.inconsistency_nats
+
+
+def test_reference_is_the_zero_residual_peak_of_2pt_em():
+    """ref - log p(o | true pose) = chi^2 / 2 for 2pt+em (Gaussian terms): check the
+    mean of the chi-square per residual coordinate against its sampling bounds."""
+    sim = _sim(None, seed=4, num_frames=40)
+    seq = sim.sequence
+    scene = api.scene_from_sequence(seq)
+    frames = api.frames_from_sequence(seq)
+    obs = api.make_options(seq.num_cameras, "2pt+em", N).params.obs
+    model = pf.presets.get_model("2pt+em")
+    ref = np.asarray(_ref_batched(frames, scene, obs, model), np.float64)
+    ll = np.asarray(
+        jax.vmap(lambda p, f: api.frame_log_likelihood(p, f, scene, "2pt+em", obs))(
+            jnp.asarray(seq.gt_pose, jnp.float32), frames
+        ),
+        np.float64,
+    )
+    dof = 2 * (seq.tail_valid.sum() + seq.tip_valid.sum()) + seq.body_valid.sum()
+    chi2 = 2.0 * np.sum(ref - ll)
+    # chi^2 with `dof` degrees of freedom: mean dof, std sqrt(2 dof); 5 sigma bounds.
+    assert abs(chi2 - dof) < 5.0 * np.sqrt(2.0 * dof), (chi2, dof)
+
+
+def test_evidence_deficit_edge_cases():
+    ref = jnp.asarray(-10.0)
+    assert float(pf.evidence_deficit(jnp.asarray(-20.0), ref, jnp.asarray(5))) == 2.0
+    assert float(pf.evidence_deficit(-jnp.inf, ref, jnp.asarray(5))) == np.inf
+    assert float(pf.evidence_deficit(jnp.nan, ref, jnp.asarray(5))) == np.inf
+    assert float(pf.evidence_deficit(-jnp.inf, ref, jnp.asarray(0))) == 0.0
+
+
+# --------------------------------------------------------------------------- recovery
+
+
+@pytest.fixture(scope="module")
+def jump_runs():
+    sim = _sim(FAULTS["jump"])
+    return sim, {
+        ("robust", 3): _track(sim.sequence, "robust", 3),
+        ("2pt+em", 3): _track(sim.sequence, "2pt+em", 3),
+        ("2pt+em", 0): _track(sim.sequence, "2pt+em", 0),
+    }
+
+
+def test_jump_is_flagged_and_recovered_by_reinitialisation(jump_runs):
+    sim, runs = jump_runs
+    gt = sim.sequence.gt_pose
+    for key in (("robust", 3), ("2pt+em", 3)):
+        r = runs[key]
+        _assert_finite_result(r)
+        inconsistent = np.flatnonzero(r.status & pf.STATUS_INCONSISTENT)
+        reinit = np.flatnonzero(r.status & pf.STATUS_REINITIALISED)
+        assert inconsistent.size and JUMP <= inconsistent[0] <= JUMP + 2, (key, inconsistent)
+        k = api.DEFAULT_REINIT_AFTER
+        assert reinit.size and inconsistent[0] + k - 1 <= reinit[0] <= JUMP + 8, (key, reinit)
+        # Low confidence while unsure: the ESS collapses at the jump.
+        assert r.ess[JUMP : JUMP + 3].min() < 0.05 * N, key
+        err = pose_errors(r.pose, gt)
+        frames = _recovery_frames(err["position_mm"], JUMP)
+        assert frames <= 8, (key, frames)
+        assert np.median(err["rotation_deg"][JUMP + 10 :]) < 5.0, key
+
+
+def test_without_reinitialisation_the_jump_takes_longer(jump_runs):
+    sim, runs = jump_runs
+    err_on = pose_errors(runs[("2pt+em", 3)].pose, sim.sequence.gt_pose)["position_mm"]
+    err_off = pose_errors(runs[("2pt+em", 0)].pose, sim.sequence.gt_pose)["position_mm"]
+    assert not np.any(runs[("2pt+em", 0)].status & pf.STATUS_REINITIALISED)
+    assert _recovery_frames(err_off, JUMP) > _recovery_frames(err_on, JUMP) + 3
+
+
+# --------------------------------------------------------------------------- step-level
+
+
+@pytest.fixture(scope="module")
+def step_setup():
+    """One frame of a clean sequence, the robust options and the jitted step that the
+    online Tracker uses (so the compile is shared)."""
+    sim = _sim(None, seed=5, num_frames=12)
+    seq = api._load(sim.sequence)
+    opts = api.make_options(seq.num_cameras, "robust", N)
+    scene = api.scene_from_sequence(seq)
+    frames = api.frames_from_sequence(seq)
+    return seq, opts, scene, frames
+
+
+def _state_around(pose, opts, std=1e-4, lost=0, seed=0):
+    std6 = jnp.asarray([std] * 3 + [10 * std] * 3, jnp.float32)
+    prior = pf.prior_from_pose(jnp.asarray(pose, jnp.float32), std6)
+    state = pf.init(jax.random.key(seed), prior, opts.config)
+    return state._replace(lost_frames=jnp.asarray(lost, jnp.int32))
+
+
+def _step(state, frame, scene, opts):
+    return api._step(state, frame, scene, opts.params, opts.config)
+
+
+def _check_state(state):
+    assert np.all(np.isfinite(np.asarray(state.position)))
+    assert np.all(np.isfinite(np.asarray(state.quat)))
+    lw = np.asarray(state.log_weight, np.float64)
+    assert np.all(np.isfinite(lw))
+    np.testing.assert_allclose(np.log(np.sum(np.exp(lw))), 0.0, atol=1e-4)
+
+
+def test_weight_collapse_from_a_nan_likelihood_is_rejected(step_setup):
+    seq, opts, scene, frames = step_setup
+    frame = api.frame_at(frames, 1)
+    # Detections that make every particle's likelihood NaN (bypassing the contract).
+    bad = frame._replace(
+        tail_px=jnp.full_like(frame.tail_px, jnp.nan), body_px=jnp.full_like(frame.body_px, jnp.nan)
+    )
+    state = _state_around(seq.gt_pose[0], opts)
+    new, info = _step(state, bad, scene, opts)
+    assert int(info.status) & pf.STATUS_WEIGHT_COLLAPSE
+    assert int(info.status) & pf.STATUS_INCONSISTENT
+    _check_state(new)
+    assert np.all(np.isfinite(np.asarray(info.pose))) and np.isfinite(float(info.log_evidence))
+    # The update was rejected: the weights are the previous (uniform) ones.
+    np.testing.assert_allclose(np.asarray(new.log_weight), -np.log(N), atol=1e-5)
+    # The next good frame is used normally.
+    new2, info2 = _step(new, api.frame_at(frames, 2), scene, opts)
+    assert not int(info2.status) & pf.STATUS_WEIGHT_COLLAPSE
+    _check_state(new2)
+    err = pose_errors(np.asarray(info2.pose, np.float64)[None], seq.gt_pose[2:3])
+    assert err["position_mm"][0] < 2.0
+
+
+def test_weight_collapse_of_an_impossible_cloud(step_setup):
+    seq, opts, scene, frames = step_setup
+    # Every particle behind the cameras that saw the needle: likelihood zero for all.
+    behind = seq.gt_pose[0].copy()
+    behind[2] = -0.5
+    state = _state_around(behind, opts)
+    new, info = _step(state, api.frame_at(frames, 1), scene, opts)
+    assert int(info.status) & pf.STATUS_WEIGHT_COLLAPSE
+    _check_state(new)
+    assert np.all(np.isfinite(np.asarray(info.pose_cov)))
+
+
+def test_nan_log_weights_in_the_state_are_treated_as_uniform(step_setup):
+    seq, opts, scene, frames = step_setup
+    state = _state_around(seq.gt_pose[0], opts)
+    state = state._replace(log_weight=jnp.full((N,), jnp.nan))
+    new, info = _step(state, api.frame_at(frames, 1), scene, opts)
+    _check_state(new)
+    assert np.all(np.isfinite(np.asarray(info.pose)))
+
+
+def test_reinitialisation_reseeds_a_lost_cloud(step_setup):
+    seq, opts, scene, frames = step_setup
+    far = seq.gt_pose[0].copy()
+    far[:3] += np.array([4e-3, -3e-3, 2e-3])  # 5.4 mm away: the cloud explains nothing
+    k = opts.config.reinit_after
+    state = _state_around(far, opts, lost=k - 1)
+    new, info = _step(state, api.frame_at(frames, 1), scene, opts)
+    status = int(info.status)
+    assert status & pf.STATUS_INCONSISTENT and status & pf.STATUS_REINITIALISED
+    assert int(new.lost_frames) == 0
+    _check_state(new)
+    # One frame of this rig pins the depth only to a few mm (5 mm stereo baseline at
+    # 70 mm): the re-seeded cloud is near the truth, and the next frames refine it.
+    err = pose_errors(np.asarray(info.pose, np.float64)[None], seq.gt_pose[1:2])
+    assert err["position_mm"][0] < 15.0
+    for t in range(2, 12):
+        new, info = _step(new, api.frame_at(frames, t), scene, opts)
+        assert not int(info.status) & pf.STATUS_INCONSISTENT, t
+    err = pose_errors(np.asarray(info.pose, np.float64)[None], seq.gt_pose[11:12])
+    assert err["position_mm"][0] < 2.0 and err["rotation_deg"][0] < 5.0
+    # The same cloud one frame earlier in its loss: flagged, counted, not re-seeded.
+    state = _state_around(far, opts, lost=k - 2)
+    new, info = _step(state, api.frame_at(frames, 1), scene, opts)
+    assert int(info.status) & pf.STATUS_INCONSISTENT
+    assert not int(info.status) & pf.STATUS_REINITIALISED
+    assert int(new.lost_frames) == k - 1
+
+
+def test_reinitialisation_refuses_inexplicable_detections(step_setup):
+    seq, opts, scene, frames = step_setup
+    frame = api.frame_at(frames, 1)
+    rng = np.random.default_rng(0)
+    size = np.asarray(seq.image_size, np.float32)[:, None, :]
+    junk = frame._replace(
+        tail_px=jnp.asarray(rng.uniform(0, 1, (2, 2)) * size[:, 0], jnp.float32),
+        tip_px=jnp.asarray(rng.uniform(0, 1, (2, 2)) * size[:, 0], jnp.float32),
+        body_px=jnp.asarray(rng.uniform(0, 1, (2, 3, 2)) * size, jnp.float32),
+    )
+    k = opts.config.reinit_after
+    state = _state_around(seq.gt_pose[0], opts, lost=k - 1)
+    new, info = _step(state, junk, scene, opts)
+    assert int(info.status) & pf.STATUS_INCONSISTENT
+    assert not int(info.status) & pf.STATUS_REINITIALISED
+    assert int(new.lost_frames) == k
+    _check_state(new)
+
+
+def test_handled_inputs_run_through_the_filter():
+    """NaN / inf pixels (invalid after validation) and huge finite pixels (past float32:
+    inf on the device) go through the real filter without NaN out."""
+    sim = _sim(None, seed=6)
+    seq = sim.sequence
+    tail, body = seq.tail.copy(), seq.body.copy()
+    tail[5, 0] = np.nan
+    tail[6, 1] = np.inf
+    body[7, 0, 1] = -np.inf
+    tail[8, 0] = 1e300  # finite float64, inf in float32
+    body[9, 1, 0] = 1e30
+    tail[10:13] = 1e12  # huge but finite in float32, both cameras
+    r = _track(seq._replace(tail=tail, body=body))
+    _assert_finite_result(r)
+    err = pose_errors(r.pose, seq.gt_pose)["position_mm"]
+    assert np.median(err[20:]) < 2.0
+
+
+# --------------------------------------------------------------------------- long runs
+
+
+def test_long_offline_run_keeps_unit_quaternions_and_flat_memory():
+    """5 000 frames through track's compiled chunks (the soak benchmark runs 100 000)."""
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        import soak
+    finally:
+        sys.path.pop(0)
+    sim = _sim(None, seed=7, num_frames=5000)
+    seq = api._load(sim.sequence)
+    opts = api.make_options(seq.num_cameras, "robust", N)
+    rows = soak.soak_offline(seq, opts, block=1000, chunk_size=CHUNK)
+    assert len(rows) == 5
+    for row in rows:
+        assert row["finite"]
+        assert row["quat_norm_error_max"] < 1e-5
+        assert row["position_error_mm_mean"] < 2.0
+    assert rows[-1]["rss_mib"] - rows[0]["rss_mib"] < 64.0
+
+
+def test_online_tracker_matches_offline_and_keeps_unit_quaternions():
+    sim = _sim(None, seed=8)
+    seq = sim.sequence
+    tracker = api.Tracker(seq, model="robust", num_particles=N, init_pose=seq.init_pose)
+    poses = []
+    for t in range(T):
+        det = {
+            "tail": seq.tail[t],
+            "tail_valid": seq.tail_valid[t],
+            "tip": seq.tip[t],
+            "tip_valid": seq.tip_valid[t],
+            "body": seq.body[t],
+            "body_valid": seq.body_valid[t],
+        }
+        est = tracker.update(det, seq.actions[t])
+        assert np.all(np.isfinite(est.pose)) and np.all(np.isfinite(est.pose_cov))
+        poses.append(est.pose)
+    q = np.asarray(tracker.state.quat, np.float64)
+    assert np.max(np.abs(np.linalg.norm(q, axis=1) - 1.0)) < 1e-5
+    offline = _track(seq)
+    # Same seed, same steps: online equals offline to float32 tolerance.
+    np.testing.assert_allclose(np.stack(poses), offline.pose, atol=1e-5)
+
+
+# --------------------------------------------------------------------------- determinism
+
+
+def test_track_is_bitwise_deterministic(fault_runs):
+    sim, first = fault_runs["jump"]
+    again = _track(sim.sequence)
+    for name in ("pose", "pose_cov", "ess", "log_evidence", "mode_weight", "status", "resampled"):
+        np.testing.assert_array_equal(getattr(first, name), getattr(again, name), err_msg=name)
+
+
+def test_track_batch_is_bitwise_deterministic_and_matches_track_to_float32():
+    seqs = [_sim(None, seed=s, num_frames=16).sequence for s in (9, 10)]
+    kwargs = dict(model="2pt+em", num_particles=64, seed=3, chunk_size=16, reinit_after=0)
+    a = api.track_batch(seqs, **kwargs)
+    b = api.track_batch(seqs, **kwargs)
+    for ra, rb in zip(a, b, strict=True):
+        for name in ("pose", "pose_cov", "ess", "log_evidence", "status"):
+            np.testing.assert_array_equal(getattr(ra, name), getattr(rb, name), err_msg=name)
+    # Sequence b uses seed + b; vmap may reorder float reductions: float32 tolerance.
+    single = api.track(seqs[1], **{**kwargs, "seed": 4})
+    np.testing.assert_allclose(a[1].pose, single.pose, atol=1e-4)
+
+
+def test_different_seeds_differ(fault_runs):
+    sim, first = fault_runs["jump"]
+    other = _track(sim.sequence, seed=1)
+    assert not np.array_equal(first.pose, other.pose)
+
+
+# --------------------------------------------------------------------------- files
+
+
+_KILL_SCRIPT = textwrap.dedent(
+    """
+    import sys, time
+    import numpy as np
+    from jaxneedle import contract
+
+    real = np.savez
+
+    def slow_savez(fh, **arrays):
+        fh.write(b"PK\\x03\\x04 partial")   # some bytes reach the temporary file
+        fh.flush()
+        print("WRITING", flush=True)
+        time.sleep(60)
+        real(fh, **arrays)
+
+    np.savez = slow_savez
+    t = 5
+    result = contract.TrackResult(
+        pose=np.zeros((t, 6)), pose_cov=np.zeros((t, 6, 6)), ess=np.ones(t),
+        log_evidence=np.zeros(t), mode_weight=np.ones(t), resampled=np.zeros(t, bool),
+        status=np.zeros(t, np.int32), seconds_per_frame=0.0, model="robust",
+        num_particles=10,
+    )
+    contract.save_result(sys.argv[1], result)
+    """
+)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGKILL, signal.SIGINT])
+@pytest.mark.parametrize("existing", [False, True])
+def test_a_killed_write_leaves_no_partial_result(tmp_path, sig, existing):
+    target = tmp_path / "out.npz"
+    if existing:
+        target.write_bytes(b"previous")
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _KILL_SCRIPT, str(target)],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert proc.stdout.readline().strip() == "WRITING"
+        proc.send_signal(sig)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode != 0
+    # The target is either absent or the untouched previous file, never partial.
+    if existing:
+        assert target.read_bytes() == b"previous"
+    else:
+        assert not target.exists()
+    leftovers = sorted(p.name for p in tmp_path.iterdir() if p.name != "out.npz")
+    if sig == signal.SIGINT:
+        assert leftovers == []  # KeyboardInterrupt: the temporary file is removed
+    else:
+        # SIGKILL cannot be caught: at most the hidden temporary file remains, which
+        # no loader ever picks up as a result.
+        assert all(n.startswith(".out.npz.") and n.endswith(".tmp") for n in leftovers)
+
+
+def test_cli_killed_mid_run_writes_no_result(tmp_path):
+    seq_path = contract.save_sequence(tmp_path / "seq.npz", _sim(None, num_frames=T).sequence)
+    out = tmp_path / "out.npz"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "jaxneedle", "track", str(seq_path), "-o", str(out)],
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    time.sleep(3.0)  # importing JAX / compiling: well before the result is written
+    proc.send_signal(signal.SIGINT)
+    try:
+        proc.wait(timeout=60)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+    assert not out.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["seq.npz"]
+
+
+def test_every_np_load_in_the_package_refuses_pickles():
+    """Static check: each ``np.load`` / ``numpy.load`` call in jaxneedle/ passes
+    ``allow_pickle=False`` literally."""
+    calls = []
+    for path in sorted((ROOT / "jaxneedle").rglob("*.py")):
+        tree = ast.parse(path.read_text(), filename=str(path))
+        for node in ast.walk(tree):
+            if not isinstance(node, ast.Call):
+                continue
+            func = node.func
+            if (
+                isinstance(func, ast.Attribute)
+                and func.attr == "load"
+                and isinstance(func.value, ast.Name)
+                and func.value.id in ("np", "numpy")
+            ):
+                kw = {k.arg: k.value for k in node.keywords}
+                ok = isinstance(kw.get("allow_pickle"), ast.Constant) and (
+                    kw["allow_pickle"].value is False
+                )
+                calls.append((f"{path.relative_to(ROOT)}:{node.lineno}", ok))
+    assert calls, "expected at least the contract's np.load"
+    assert all(ok for _, ok in calls), [c for c, ok in calls if not ok]
+
+
+def test_a_pickled_result_member_is_rejected(tmp_path):
+    path = tmp_path / "out.npz"
+    arrays = {k: np.zeros(3) for k in contract.RESULT_KEYS}
+    arrays["pose"] = np.array([object()], dtype=object)
+    with open(path, "wb") as fh:
+        np.savez(fh, **arrays)
+    with pytest.raises(contract.ContractError, match="^pose: object"):
+        contract.load_result(path)
+
+
+def test_frame_type_is_unchanged():
+    # The reliability code relies on these fields (a guard against silent renames).
+    assert Frame._fields[:6] == (
+        "tail_px",
+        "tail_valid",
+        "tip_px",
+        "tip_valid",
+        "body_px",
+        "body_valid",
+    )
+    assert pf.FilterState._fields[-1] == "lost_frames"

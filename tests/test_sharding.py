@@ -1,0 +1,140 @@
+"""Scale-out: ``track_batch`` sharded over several (simulated CPU) devices.
+
+XLA_FLAGS must be set before JAX initialises, so the multi-device checks run in a
+subprocess with ``--xla_force_host_platform_device_count=4``; the parent process keeps
+its single CPU device.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxneedle import sharding
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# Runs in a fresh interpreter with 4 CPU devices.  B = 3 sequences of different lengths
+# (not a multiple of 4: the batch is padded to 4), typed PRNG keys in the state.
+_SCRIPT = textwrap.dedent(
+    """
+    import json, sys
+    import jax, numpy as np
+    from jaxneedle import api, sharding
+    from jaxneedle.simulator import simulate
+
+    assert len(jax.devices()) == 4, jax.devices()
+    seqs = [
+        simulate("paper", motion="moving", num_frames=t, seed=s, include_init_pose=True).sequence
+        for s, t in ((0, 10), (1, 7), (2, 10))
+    ]
+    opts = dict(model="2pt+em", num_particles=64, seed=5, chunk_size=10, reinit_after=0)
+
+    # The state really is sharded: padded to 4, one element per device.
+    tree = {"x": np.arange(3.0), "key": jax.random.split(jax.random.key(0), 3)}
+    placed = sharding.shard_batch(tree)
+    shards = placed["x"].addressable_shards
+    layout = sorted((str(s.device), s.data.shape[0]) for s in shards)
+    key_devices = len(placed["key"].sharding.device_set)
+
+    multi = api.track_batch(seqs, **opts)
+    single = api.track_batch(seqs, devices=jax.devices()[:1], **opts)
+    out = {"layout": layout, "key_devices": key_devices, "x": np.asarray(placed["x"]).tolist()}
+    for name in ("pose", "pose_cov", "ess", "log_evidence", "mode_weight", "status"):
+        a = [np.asarray(getattr(r, name), np.float64) for r in multi]
+        b = [np.asarray(getattr(r, name), np.float64) for r in single]
+        out[name] = {
+            "shapes_equal": [x.shape == y.shape for x, y in zip(a, b)],
+            "max_abs": max(float(np.max(np.abs(x - y), initial=0.0)) for x, y in zip(a, b)),
+            "bitwise": all(np.array_equal(x, y) for x, y in zip(a, b)),
+            "finite": all(bool(np.all(np.isfinite(x))) for x in a),
+        }
+    out["lengths"] = [int(r.pose.shape[0]) for r in multi]
+    print("RESULT " + json.dumps(out))
+    """
+)
+
+
+def _run_script(script: str, num_devices: int) -> dict:
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={num_devices}"
+    env["JAX_PLATFORMS"] = "cpu"
+    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
+    proc = subprocess.run(
+        [sys.executable, "-c", script],
+        env=env,
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")][-1]
+    return json.loads(line[len("RESULT ") :])
+
+
+@pytest.fixture(scope="module")
+def four_devices() -> dict:
+    return _run_script(_SCRIPT, 4)
+
+
+def test_batch_is_padded_and_spread_over_four_devices(four_devices):
+    # 3 elements -> padded to 4 (copy of the last), one per device; keys sharded too.
+    assert four_devices["layout"] == [(f"TFRT_CPU_{i}", 1) for i in range(4)] or (
+        sorted(n for _, n in four_devices["layout"]) == [1, 1, 1, 1]
+        and len({d for d, _ in four_devices["layout"]}) == 4
+    )
+    assert four_devices["key_devices"] == 4
+    assert four_devices["x"] == [0.0, 1.0, 2.0, 2.0]
+
+
+def test_sharded_results_equal_the_single_device_run(four_devices):
+    assert four_devices["lengths"] == [10, 7, 10]
+    tol = {"pose": 1e-5, "pose_cov": 1e-9, "ess": 1e-2, "log_evidence": 1e-3, "mode_weight": 1e-5}
+    for name, atol in tol.items():
+        stats = four_devices[name]
+        assert all(stats["shapes_equal"]), name
+        assert stats["finite"], name
+        assert stats["max_abs"] <= atol, (name, stats)
+    assert four_devices["status"]["bitwise"]
+
+
+def test_shard_batch_is_a_no_op_on_one_device():
+    tree = {"a": jnp.arange(5.0), "key": jax.random.split(jax.random.key(1), 5)}
+    out = sharding.shard_batch(tree, devices=jax.devices()[:1])
+    assert out is tree
+
+
+def test_padded_size():
+    assert [sharding.padded_size(b, 4) for b in (1, 3, 4, 5, 8, 9)] == [4, 4, 4, 8, 8, 12]
+    assert sharding.padded_size(7, 1) == 7
+
+
+def test_shard_batch_rejects_ragged_leading_axes():
+    devices = jax.devices()
+    if len(devices) < 2:
+        # One device: nothing is placed, so nothing is checked; use a fake second device.
+        devices = [devices[0], devices[0]]
+    with pytest.raises(ValueError, match="tree: expected one leading batch size"):
+        sharding.shard_batch({"a": np.zeros(3), "b": np.zeros(4)}, devices=devices)
+
+
+def test_batch_mesh_needs_a_device():
+    with pytest.raises(ValueError, match="devices"):
+        sharding.batch_mesh([])
+
+
+def test_mesh_axis_name():
+    mesh = sharding.batch_mesh()
+    assert mesh.axis_names == ("batch",)
+    assert mesh.devices.size == len(jax.devices())
+    np.testing.assert_array_equal(mesh.devices.ravel(), np.array(jax.devices()))
