@@ -108,7 +108,7 @@ def main(argv=None) -> int:
     parser.add_argument("--particles", type=int, default=500)
     parser.add_argument("--model", default="2pt+em")
     parser.add_argument("--chunk-size", type=int, default=32)
-    parser.add_argument("--reinit-after", type=int, default=3)
+    parser.add_argument("--reinit-after", type=int, default=None, help="default: per model")
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--timeout", type=float, default=1800.0)
     parser.add_argument("--out", default="results/scaleout.json")

@@ -30,7 +30,11 @@ from jaxneedle.types import Frame, Scene
 DEFAULT_MOTION_STD = (1e-4, 1e-3)  # per frame: position (m), rotation (rad)
 DEFAULT_INIT_STD = (2e-3, 0.05)  # around a given init_pose: position (m), rotation (rad)
 DEFAULT_CHUNK = 64
-DEFAULT_REINIT_AFTER = 3  # consecutive inconsistent frames before re-initialising
+#: Consecutive inconsistent frames before re-initialising from the detections, for
+#: models with an outlier-robust likelihood (``robust``); ``reinit_after=None`` means this
+#: for those models and 0 (off) for the others, where outliers alone make frames
+#: inconsistent and a re-initialisation can replace a good cloud by a pose fitted to them.
+DEFAULT_REINIT_AFTER = 3
 DTYPE = jnp.float32
 
 
@@ -131,16 +135,19 @@ def make_options(
     resampling: str = "stratified",
     ess_threshold: float = 0.5,
     obs_params: ObsParams | None = None,
-    reinit_after: int = DEFAULT_REINIT_AFTER,
+    reinit_after: int | None = None,
 ) -> Options:
     """Validate the user's options (host side) and build config and parameters.
 
     ``reinit_after``: re-initialise from the detections after this many consecutive
-    inconsistent frames (``jaxneedle.filter.STATUS_INCONSISTENT``); 0 disables it.
+    inconsistent frames (``jaxneedle.filter.STATUS_INCONSISTENT``); 0 disables it; None:
+    ``DEFAULT_REINIT_AFTER`` for outlier-robust models, else 0.
     """
     model = presets.get_model(model)
     num_particles = _check_int("num_particles", num_particles, 1)
     seed = _check_int("seed", seed, 0)
+    if reinit_after is None:
+        reinit_after = DEFAULT_REINIT_AFTER if model.robust else 0
     reinit_after = _check_int("reinit_after", reinit_after, 0)
     config = pf.FilterConfig(
         model=model,
@@ -281,7 +288,7 @@ def track(
     ess_threshold: float = 0.5,
     obs_params: ObsParams | None = None,
     chunk_size: int = DEFAULT_CHUNK,
-    reinit_after: int = DEFAULT_REINIT_AFTER,
+    reinit_after: int | None = None,
 ) -> TrackResult:
     """Track the needle through a whole sequence (Algorithm 1, offline).
 
@@ -300,7 +307,8 @@ def track(
       chunk_size: frames per compiled scan chunk.
       reinit_after: re-initialise from the detections after this many consecutive
         inconsistent frames (status bit ``STATUS_INCONSISTENT``; the re-seeded frame has
-        ``STATUS_REINITIALISED``); 0 disables it.
+        ``STATUS_REINITIALISED``); 0 disables it; None (default): 3 for the
+        outlier-robust ``robust`` preset, 0 for the others (see ``DEFAULT_REINIT_AFTER``).
 
     Returns:
       A ``TrackResult`` (the contract's result fields).
@@ -423,7 +431,7 @@ def track_batch(
     obs_params: ObsParams | None = None,
     chunk_size: int = DEFAULT_CHUNK,
     devices=None,
-    reinit_after: int = DEFAULT_REINIT_AFTER,
+    reinit_after: int | None = None,
 ) -> list[TrackResult]:
     """Track many sequences at once (``vmap`` over sequences), same options as ``track``.
 
@@ -573,7 +581,7 @@ class Tracker:
         resampling: str = "stratified",
         ess_threshold: float = 0.5,
         obs_params: ObsParams | None = None,
-        reinit_after: int = DEFAULT_REINIT_AFTER,
+        reinit_after: int | None = None,
     ):
         self._template = _scene_template(scene, _check_int("num_body", num_body, 0), init_pose)
         self._opts = make_options(

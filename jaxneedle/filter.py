@@ -20,7 +20,7 @@ from jax import Array, lax
 from jax.scipy.special import logsumexp
 
 from jaxneedle import estimate as estimate_lib
-from jaxneedle import motion, resampling
+from jaxneedle import motion, prng, resampling
 from jaxneedle.geometry import so3
 from jaxneedle.observations import presets
 from jaxneedle.observations.params import ObsParams
@@ -61,9 +61,10 @@ class FilterConfig:
     #: have a reference: models with an ellipse, pose or nccs term never flag.
     inconsistency_nats: float = 8.0
     #: Re-initialise from the detections (``initialise.prior_from_frame``) after this many
-    #: consecutive inconsistent frames; 0 disables it (and keeps it out of the compiled
-    #: step).
-    reinit_after: int = 3
+    #: consecutive inconsistent frames; 0 (the default here) disables it and keeps it out
+    #: of the compiled step.  ``jaxneedle.api`` turns it on (3) for outlier-robust models,
+    #: where outliers alone cannot make a good cloud look lost.
+    reinit_after: int = 0
     #: Fraction of the cloud, the lowest-weight particles, re-seeded at a re-initialisation.
     reinit_fraction: float = 0.5
 
@@ -115,6 +116,21 @@ class StepInfo(NamedTuple):
     resampled: Array  # () bool
     status: Array  # () int32 bit flags
     num_observations: Array  # () int32 detections used
+
+
+def empty_info(dtype) -> StepInfo:
+    """The all-zero StepInfo of a skipped (padding) frame; same structure as ``step``'s."""
+    z = jnp.zeros((), dtype)
+    return StepInfo(
+        pose=jnp.zeros(6, dtype),
+        pose_cov=jnp.zeros((6, 6), dtype),
+        ess=z,
+        log_evidence=z,
+        mode_weight=z,
+        resampled=jnp.zeros((), bool),
+        status=jnp.zeros((), jnp.int32),
+        num_observations=jnp.zeros((), jnp.int32),
+    )
 
 
 def prior_from_pose(pose: Array, std: Array) -> Prior:
@@ -192,9 +208,9 @@ def regularize(
     c = jax.lax.stop_gradient(cov) * bandwidth**2 + jnp.eye(6, dtype=dtype) * 1e-18
     chol = jnp.linalg.cholesky(c)
     chol = jnp.where(jnp.all(jnp.isfinite(chol)), chol, jnp.zeros_like(chol))
-    z = motion.standard_normal(key, (positions.shape[0], 6), dtype)
-    # z @ chol.T as explicit multiply-adds: XLA fuses them with the perturbation below.
-    delta = sum(z[:, k : k + 1] * chol[None, :, k] for k in range(6))
+    # The product materialises the draws once (fused into their consumers, the hash
+    # would be recomputed for every output entry).
+    delta = prng.normal(key, (positions.shape[0], 6), dtype) @ chol.T
     return motion.perturb_left(positions, quats, delta)
 
 
@@ -261,11 +277,11 @@ def _reseed(
     quats: Array,
     log_weight: Array,
     joint_log_weight: Array,
+    prev_log_weight: Array,
     frame: Frame,
     scene: Scene,
     params: FilterParams,
     config: FilterConfig,
-    reference: Array,
     num_obs: Array,
 ) -> tuple[Array, Array, Array, Array]:
     """Sensor resetting (Lenser & Veloso 2000): replace the lowest-weight particles by
@@ -292,13 +308,29 @@ def _reseed(
     # by p(o_t | x) again would count the frame twice and, on a rig that cannot tell the
     # two circle poses apart in one frame, drop one of them before later frames decide.
     new_lw = jnp.full((n_new,), new_evidence - jnp.log(n), joint_log_weight.dtype)
-    # Stricter than the flag: the best re-seeded particle must explain the frame about as
-    # well as a tracked needle does (clean frames: 0.5-2 nats per observation), so a
-    # frame with outliers, or one that only a wrong pose half-explains, does not hijack
-    # the cloud; and the re-seeded cloud must explain it better than the lost one.
-    best_deficit = evidence_deficit(jnp.max(new_ll), reference, num_obs)
-    old_evidence = logsumexp(joint_log_weight)
-    accept = ok & (best_deficit <= 0.5 * config.inconsistency_nats) & (new_evidence > old_evidence)
+    # The decision is taken under the outlier-robust variant of the model, so that a few
+    # outliers (which make a non-robust model's evidence collapse) neither declare a good
+    # cloud lost nor let a pose fitted to them take over: (1) the old cloud is lost under
+    # the robust model too; (2) the best re-seeded particle explains the frame about as
+    # well as a tracked needle does (clean frames: 0.5-2 nats per observation; here at
+    # most half the flag threshold); (3) the re-seeded cloud beats the old one.
+    rmodel = dataclasses.replace(config.model, robust=True)
+    rref = reference_log_likelihood(frame, scene, params.obs, rmodel)
+    old_rll, _ = particle_log_likelihoods(positions, quats, frame, scene, params.obs, rmodel)
+    old_rev = logsumexp(prev_log_weight + resampling.sanitize(old_rll))
+    if config.model.robust:
+        new_rll = new_ll
+    else:
+        new_rll, _ = particle_log_likelihoods(new_pos, new_quat, frame, scene, params.obs, rmodel)
+        new_rll = resampling.sanitize(new_rll)
+    new_rev = logsumexp(new_rll) - jnp.log(n_new)
+    thr = config.inconsistency_nats
+    accept = (
+        ok
+        & (evidence_deficit(old_rev, rref, num_obs) > thr)
+        & (evidence_deficit(jnp.max(new_rll), rref, num_obs) <= 0.5 * thr)
+        & (new_rev > old_rev)
+    )
     idx = jnp.argsort(joint_log_weight)[:n_new]  # the lowest weights
     pos = positions.at[idx].set(new_pos)
     quat = quats.at[idx].set(new_quat)
@@ -318,6 +350,7 @@ def _track_loss(
     quats: Array,
     log_weight: Array,
     joint_log_weight: Array,
+    prev_log_weight: Array,
     log_z: Array,
     num_obs: Array,
     key: Array,
@@ -356,11 +389,11 @@ def _track_loss(
             q,
             lw,
             joint_log_weight,
+            prev_log_weight,
             frame,
             scene,
             params,
             config,
-            reference,
             num_obs,
         )
 
@@ -398,6 +431,7 @@ def step(
         quats,
         lw,
         lw_prev + ll,
+        lw_prev,
         log_z,
         num_obs,
         k_resample,
@@ -471,10 +505,8 @@ def run(
 
     def body(carry, xs):
         frame, m = xs
-        info_shape = jax.eval_shape(lambda c, f: step(c, f, scene, params, config)[1], carry, frame)
-
         def skip(c, f):
-            return c, jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), info_shape)
+            return c, empty_info(c.position.dtype)
 
         return lax.cond(m, lambda c, f: step(c, f, scene, params, config), skip, carry, frame)
 

@@ -72,20 +72,25 @@ def refine_pose(
     perturbation: ``b += d_b``, ``R = exp(d_r) R``.
 
     Returns:
-      (pose (6,), cost () = sum of squared whitened residuals, hessian (6, 6) = J^T J)
+      (pose (6,), cost () = sum of squared whitened residuals, jacobian (R, 6) of the
+      residuals at the last linearisation point)
     """
 
     def resid(delta, b, rot):
         return window_residuals(b + delta[:3], so3.exp(delta[3:]) @ rot, frames, scene, sigma_px)
 
+    def resid_and_jac(b, rot):
+        jac, r = jax.jacfwd(lambda d: (resid(d, b, rot),) * 2, has_aux=True)(zero)
+        return r, jac
+
     zero = jnp.zeros(6, pose.dtype)
     b0, r0 = pose[:3], so3.exp(pose[3:])
-    c0 = jnp.sum(resid(zero, b0, r0) ** 2)
+    k, c, m = frames.body_valid.shape
+    n_res = k * c * (4 + m)  # tail (2) + tip (2) + body (m) residuals per camera and frame
 
     def body(_, carry):
-        b, rot, lam, cost = carry
-        jac = jax.jacfwd(resid)(zero, b, rot)
-        r = resid(zero, b, rot)
+        b, rot, lam, cost, _ = carry
+        r, jac = resid_and_jac(b, rot)
         h = jac.T @ jac
         g = jac.T @ r
         damp = lam * (jnp.diag(h) + 1e-12) + 1e-12
@@ -99,24 +104,15 @@ def refine_pose(
             jnp.where(better, rot2, rot),
             jnp.where(better, lam * 0.3, lam * 5.0),
             jnp.where(better, c2, cost),
+            jac,
         )
 
-    b, rot, _, cost = lax.fori_loop(
-        0, iterations, body, (b0, r0, jnp.asarray(1e-3, pose.dtype), c0)
-    )
+    # cost +inf: the first (lightly damped) Gauss-Newton step is always taken.
+    init = (b0, r0, jnp.asarray(1e-3, pose.dtype), jnp.asarray(jnp.inf, pose.dtype),
+            jnp.zeros((n_res, 6), pose.dtype))
+    b, rot, _, cost, jac = lax.fori_loop(0, iterations, body, init)
     pose_out = jnp.concatenate([b, so3.log(rot)])
-    return pose_out, cost, jnp.zeros((6, 6), pose.dtype)
-
-
-def _hessian_first_frame(pose: Array, frame: Frame, scene: Scene, sigma_px: Array) -> Array:
-    zero = jnp.zeros(6, pose.dtype)
-    b, rot = pose[:3], so3.exp(pose[3:])
-
-    def resid(delta):
-        return frame_residuals(b + delta[:3], so3.exp(delta[3:]) @ rot, frame, scene, sigma_px)
-
-    jac = jax.jacfwd(resid)(zero)
-    return jac.T @ jac
+    return pose_out, cost, jac
 
 
 def prior_from_frames(
@@ -143,33 +139,30 @@ def prior_from_frames(
       min_weight: floor of a candidate's mixture weight relative to the best one.
 
     Returns:
-      (prior with 4C components, ok () bool: at least one candidate exists)
+      (prior with 2C components, ok () bool: at least one candidate exists)
     """
     frame = jax.tree_util.tree_map(lambda a: a[0], frames)
-    # Candidates from both fits: the direct fit often returns a hyperbola on short noisy
-    # arcs; the ellipse-specific fit always returns an ellipse but shrinks short arcs.
-    cands = [
-        circle_pose.pose_candidates_from_frame(
-            scene.intrinsics,
-            scene.extrinsics,
-            scene.radius_m,
-            scene.arc_rad,
-            frame.tail_px,
-            frame.tail_valid,
-            frame.tip_px,
-            frame.tip_valid,
-            frame.body_px,
-            frame.body_valid,
-            fit=fit,
-        )
-        for fit in ("direct", "fitzgibbon")
-    ]
-    poses = jnp.concatenate([c[0] for c in cands])
-    ok = jnp.concatenate([c[2] for c in cands])
-    refined, cost, _ = jax.vmap(lambda p: refine_pose(p, frames, scene, sigma_px, iterations))(
-        poses
+    # The ellipse-specific fit: the direct fit (constant fixed to 1) returns a hyperbola on
+    # a third of short noisy arcs; the LM refinement removes the ellipse-specific fit's
+    # shrinkage bias.
+    poses, _, ok = circle_pose.pose_candidates_from_frame(
+        scene.intrinsics,
+        scene.extrinsics,
+        scene.radius_m,
+        scene.arc_rad,
+        frame.tail_px,
+        frame.tail_valid,
+        frame.tip_px,
+        frame.tip_valid,
+        frame.body_px,
+        frame.body_valid,
+        fit="fitzgibbon",
     )
-    hess = jax.vmap(lambda p: _hessian_first_frame(p, frame, scene, sigma_px))(refined)
+    refined, cost, jac = jax.vmap(
+        lambda p: refine_pose(p, frames, scene, sigma_px, iterations)
+    )(poses)
+    n0 = frame.tail_px.size + frame.tip_px.size + frame.body_valid.size  # frame 0's rows
+    hess = jnp.einsum("kri,krj->kij", jac[:, :n0], jac[:, :n0])
     max_std = jnp.asarray([MAX_PRIOR_STD[0]] * 3 + [MAX_PRIOR_STD[1]] * 3, poses.dtype)
     prior_info = jnp.diag(1.0 / max_std**2)
 

@@ -30,6 +30,7 @@ Example:
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from typing import NamedTuple
@@ -113,6 +114,23 @@ def _theta_to_params(theta: dict, base: pf.FilterParams, num_cameras: int) -> pf
     return base._replace(motion_std=motion6, obs=base.obs._replace(sigma_px=sigma))
 
 
+def _loss(theta, key, data, config):
+    prior, frames, scene, base = data
+    params = _theta_to_params(theta, base, scene.intrinsics.shape[0])
+    return -log_marginal_likelihood(params, prior, frames, scene, config, key)
+
+
+#: Compiled once per (config, shapes): repeated calls on same-size data reuse it.
+_loss_and_grad = jax.jit(jax.value_and_grad(_loss), static_argnames="config")
+
+
+@functools.partial(jax.jit, static_argnames="optimizer")
+def _apply(theta, grads, opt_state, optimizer):
+    grads = jax.tree_util.tree_map(lambda g: jnp.where(jnp.isfinite(g), g, 0.0), grads)
+    updates, opt_state = optimizer.update(grads, opt_state, theta)
+    return optax.apply_updates(theta, updates), opt_state
+
+
 def learn_noise(
     sequence,
     init_sigma_px: float = 1.0,
@@ -187,29 +205,18 @@ def learn_noise(
     frames = jax.tree_util.tree_map(lambda a: a[:t_total], frames)
     config = opts.config
     base = opts.params
-    c = seq.num_cameras
 
     theta = {
         "log_sigma_px": jnp.asarray(math.log(init_sigma_px), jnp.float32),
         "log_motion_std": jnp.log(base.motion_std[jnp.asarray([0, 3])]).astype(jnp.float32),
     }
 
-    def loss(th, key):
-        params = _theta_to_params(th, base, c)
-        return -log_marginal_likelihood(params, prior, frames, scene, config, key)
-
-    loss_and_grad = jax.jit(jax.value_and_grad(loss))
     labels = {"log_sigma_px": "learn", "log_motion_std": "learn" if learn_motion else "fixed"}
     optimizer = optax.multi_transform(
-        {"learn": optax.adam(learning_rate), "fixed": optax.set_to_zero()}, labels
+        {"learn": optax.adam(float(learning_rate)), "fixed": optax.set_to_zero()}, labels
     )
     opt_state = optimizer.init(theta)
-
-    @jax.jit
-    def apply(th, grads, state):
-        grads = jax.tree_util.tree_map(lambda g: jnp.where(jnp.isfinite(g), g, 0.0), grads)
-        updates, state = optimizer.update(grads, state, th)
-        return optax.apply_updates(th, updates), state
+    data = (prior, frames, scene, base)
 
     base_key = jax.random.key(opts.seed)
     hist_sigma, hist_motion, hist_lml, iterates = [], [], [], []
@@ -217,14 +224,14 @@ def learn_noise(
     for s in range(steps):
         key = base_key if common_random_numbers else jax.random.fold_in(base_key, s)
         start = time.perf_counter()
-        value, grads = loss_and_grad(theta, key)
+        value, grads = _loss_and_grad(theta, key, data, config)
         value = float(value)
         if s > 0:
             seconds.append(time.perf_counter() - start)
         hist_sigma.append(float(jnp.exp(theta["log_sigma_px"])))
         hist_motion.append(np.exp(np.asarray(theta["log_motion_std"], np.float64)))
         hist_lml.append(-value)
-        theta, opt_state = apply(theta, grads, opt_state)
+        theta, opt_state = _apply(theta, grads, opt_state, optimizer)
         iterates.append(jax.tree_util.tree_map(np.asarray, theta))
     n_avg = max(1, int(round(average_fraction * steps)))
     tail = iterates[-n_avg:]
@@ -241,3 +248,50 @@ def learn_noise(
         history=history,
         seconds_per_step=float(np.mean(seconds)) if seconds else float("nan"),
     )
+
+
+def main(argv=None) -> None:
+    """``python -m jaxneedle.learn``: learned vs true sigma_px on the paper scene."""
+    import argparse
+
+    from jaxneedle import simulator
+
+    parser = argparse.ArgumentParser(description=main.__doc__)
+    parser.add_argument("--true", type=float, nargs="+", default=[1.0, 1.5])
+    parser.add_argument("--init", type=float, nargs="+", default=[0.5, 3.0])
+    parser.add_argument("--seeds", type=int, default=2)
+    parser.add_argument("--frames", type=int, default=40)
+    parser.add_argument("--particles", type=int, default=300)
+    parser.add_argument("--steps", type=int, default=60)
+    parser.add_argument("--motion", default="static")
+    parser.add_argument("--learn-motion", action="store_true")
+    args = parser.parse_args(argv)
+    for true in args.true:
+        for seed in range(args.seeds):
+            sim = simulator.simulate(
+                scene="paper",
+                motion=args.motion,
+                num_frames=args.frames,
+                sigma_px=true,
+                seed=seed,
+            )
+            for init in args.init:
+                res = learn_noise(
+                    sim.sequence,
+                    init_sigma_px=init,
+                    learn_motion=args.learn_motion,
+                    steps=args.steps,
+                    num_particles=args.particles,
+                    seed=seed,
+                )
+                print(
+                    f"true {true:.2f} px  seed {seed}  start {init:.2f}  learned "
+                    f"{res.sigma_px:.3f} px ({100 * (res.sigma_px / true - 1):+5.1f} %)  "
+                    f"motion {res.motion_std[0]:.2e} m {res.motion_std[1]:.2e} rad  "
+                    f"{res.seconds_per_step:.2f} s/step",
+                    flush=True,
+                )
+
+
+if __name__ == "__main__":
+    main()

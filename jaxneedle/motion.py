@@ -6,19 +6,17 @@ PRNG call per frame instead of one per particle).
 
 Speed (the motion step runs for every particle and frame): on the CPU, XLA lowers
 ``sin``/``cos`` to scalar library calls (about 20x a vectorised multiply-add), and
-``jax.random.normal`` with the default (partitionable) threefry spends one full
-threefry block per 32-bit word.  ``standard_normal`` and ``quat_from_axis_angle_fast``
-avoid both with the same law and float32 accuracy; ``benchmarks/`` measures the gain.
+``jax.random.normal``'s hash runs as a rolled loop.  ``quat_from_axis_angle_fast`` and
+``jaxneedle.prng`` avoid both, with the same law and float32 accuracy; ``benchmarks/``
+measures the gain.
 """
 
 from __future__ import annotations
 
-import jax
-import jax.extend.random as jax_random_ext
 import jax.numpy as jnp
-import numpy as np
 from jax import Array, lax
 
+from jaxneedle import prng
 from jaxneedle.geometry import so3
 
 # Cephes sinf / cosf: Cody-Waite split of pi / 2 and minimax polynomials on [-pi/4, pi/4].
@@ -26,34 +24,6 @@ _TWO_OVER_PI = 0.6366197723675814
 _PIO2_HI, _PIO2_MID, _PIO2_LO = 1.5703125, 4.837512969970703125e-4, 7.549789954891882e-8
 _SIN_COEFFS = (-1.6666654611e-1, 8.3321608736e-3, -1.9515295891e-4)
 _COS_COEFFS = (4.166664568298827e-2, -1.388731625493765e-3, 2.443315711809948e-5)
-
-
-def _is_threefry(key: Array) -> bool:
-    return jnp.issubdtype(key.dtype, jax.dtypes.prng_key) and (
-        str(jax.random.key_impl(key)) == "threefry2x32"
-    )
-
-
-def standard_normal(key: Array, shape: tuple[int, ...], dtype=jnp.float32) -> Array:
-    """Standard-normal draws of ``shape``: the law of ``jax.random.normal``, faster.
-
-    Same inverse-CDF transform as ``jax.random.normal`` (``sqrt(2) erfinv(u)``, u
-    uniform on (-1, 1) with 23 random mantissa bits), fed by counter-mode threefry2x32
-    on the counters 0..n-1 with both output words of each block used (half the hashing
-    of the default partitionable mode).  Deterministic for a key on every backend, and
-    consistent under ``vmap``.  Other key implementations and float64 fall back to
-    ``jax.random.normal``.  The streams differ from ``jax.random.normal``'s.
-    """
-    dtype = jnp.dtype(dtype)
-    if dtype != jnp.float32 or not _is_threefry(key):
-        return jax.random.normal(key, shape, dtype)
-    size = int(np.prod(shape))
-    bits = jax_random_ext.threefry_2x32(jax.random.key_data(key), lax.iota(jnp.uint32, size))
-    # 23 random mantissa bits -> [0, 1) -> (-1, 1), as jax.random.uniform does.
-    unit = lax.bitcast_convert_type((bits >> 9) | np.uint32(0x3F800000), jnp.float32) - 1.0
-    lo = np.nextafter(np.float32(-1.0), np.float32(0.0))
-    u = jnp.maximum(lo, unit * (np.float32(1.0) - lo) + lo)
-    return (np.float32(np.sqrt(2.0)) * lax.erf_inv(u)).reshape(shape)
 
 
 def _sincos(x: Array) -> tuple[Array, Array, Array]:
@@ -79,6 +49,51 @@ def _sincos(x: Array) -> tuple[Array, Array, Array]:
     return sin_x, cos_x, q
 
 
+def _quat_exp_components(wx: Array, wy: Array, wz: Array) -> tuple[Array, ...]:
+    """(w, x, y, z) of ``exp(omega)`` from the three components of omega (any shape).
+
+    float32: polynomial sin / cos (no library calls), and ``sin(h) / h`` straight from
+    its polynomial in the primary range (finite values and gradients at 0).  Other
+    dtypes: ``jnp.sin`` / ``jnp.cos`` as in ``so3.quat_from_axis_angle``.
+    """
+    sq = wx * wx + wy * wy + wz * wz
+    pos = sq > 0.0
+    half = 0.5 * jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
+    if half.dtype == jnp.float32:
+        sin_h, cos_h, quadrant = _sincos(half)
+        z = half * half
+        s1, s2, s3 = _SIN_COEFFS
+        sinc_poly = 1.0 + z * (s1 + z * (s2 + z * s3))  # sin(h) / h for |h| <= pi / 4
+        primary = quadrant == 0
+        sinc = jnp.where(primary, sinc_poly, sin_h / jnp.where(primary, 1.0, half))
+    else:
+        small = half < 1e-4
+        h_safe = jnp.where(small, 1.0, half)
+        sinc = jnp.where(small, 1.0 - half * half / 6.0, jnp.sin(h_safe) / h_safe)
+        cos_h = jnp.cos(half)
+    k = 0.5 * sinc
+    return cos_h, k * wx, k * wy, k * wz
+
+
+def _quat_multiply_components(p: tuple, q: tuple) -> tuple[Array, ...]:
+    """Hamilton product ``p * q`` of quaternions given as (w, x, y, z) components."""
+    pw, px, py, pz = p
+    qw, qx, qy, qz = q
+    return (
+        pw * qw - px * qx - py * qy - pz * qz,
+        pw * qx + px * qw + py * qz - pz * qy,
+        pw * qy - px * qz + py * qw + pz * qx,
+        pw * qz + px * qy - py * qx + pz * qw,
+    )
+
+
+def _quat_normalize_components(q: tuple) -> tuple[Array, ...]:
+    """``so3.quat_normalize`` on (w, x, y, z) components."""
+    eps = float(jnp.finfo(q[0].dtype).eps)
+    scale = lax.rsqrt(jnp.maximum(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3], eps))
+    return tuple(c * scale for c in q)
+
+
 def quat_from_axis_angle_fast(omega: Array) -> Array:
     """``so3.quat_from_axis_angle`` without transcendental library calls.
 
@@ -87,52 +102,24 @@ def quat_from_axis_angle_fast(omega: Array) -> Array:
 
     Returns:
       (..., 4) unit quaternions (w, x, y, z), equal to ``so3.quat_from_axis_angle`` to
-      float32 round-off (float64 inputs use it directly).  Finite values and gradients
-      at 0 (the half-angle ``sin(h) / h`` comes from its polynomial, no division).
+      float32 round-off.  Finite values and gradients at 0.
     """
     omega = jnp.asarray(omega)
-    if omega.dtype != jnp.float32:
-        fn = so3.quat_from_axis_angle
-        for _ in range(omega.ndim - 1):
-            fn = jax.vmap(fn)
-        return fn(omega)
-    sq = jnp.sum(omega * omega, axis=-1, keepdims=True)
-    pos = sq > 0.0
-    half = 0.5 * jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
-    sin_h, cos_h, quadrant = _sincos(half)
-    z = half * half
-    s1, s2, s3 = _SIN_COEFFS
-    sinc_poly = 1.0 + z * (s1 + z * (s2 + z * s3))  # sin(h) / h for |h| <= pi / 4
-    primary = quadrant == 0
-    sinc = jnp.where(primary, sinc_poly, sin_h / jnp.where(primary, 1.0, half))
-    return jnp.concatenate([cos_h, (0.5 * sinc) * omega], axis=-1)
-
-
-def quat_multiply_batched(p: Array, q: Array) -> Array:
-    """Hamilton products ``p * q`` over (..., 4) arrays (broadcasting)."""
-    pw, px, py, pz = p[..., 0], p[..., 1], p[..., 2], p[..., 3]
-    qw, qx, qy, qz = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return jnp.stack(
-        [
-            pw * qw - px * qx - py * qy - pz * qz,
-            pw * qx + px * qw + py * qz - pz * qy,
-            pw * qy - px * qz + py * qw + pz * qx,
-            pw * qz + px * qy - py * qx + pz * qw,
-        ],
-        axis=-1,
-    )
-
-
-def quat_normalize_batched(q: Array) -> Array:
-    """Project (..., 4) quaternions onto the unit sphere (as ``so3.quat_normalize``)."""
-    eps = float(jnp.finfo(q.dtype).eps)
-    return q * lax.rsqrt(jnp.maximum(jnp.sum(q * q, axis=-1, keepdims=True), eps))
+    return jnp.stack(_quat_exp_components(omega[..., 0], omega[..., 1], omega[..., 2]), axis=-1)
 
 
 def perturb_left(positions: Array, quats: Array, delta: Array) -> tuple[Array, Array]:
-    """``b + delta[:3]``, ``exp(delta[3:]) R`` for all particles ((N, 3), (N, 4), (N, 6))."""
-    dq = quat_from_axis_angle_fast(delta[..., 3:])
-    return positions + delta[..., :3], quat_normalize_batched(quat_multiply_batched(dq, quats))
+    """``b + delta[:3]``, ``exp(delta[3:]) R`` for all particles ((N, 3), (N, 4), (N, 6)).
+
+    Component by component, with one stack at the end: XLA (CPU) then fuses it into one
+    loop; reductions over the small trailing axes would each become a separate kernel.
+    """
+    d = [delta[..., k] for k in range(6)]
+    q = tuple(quats[..., k] for k in range(4))
+    dq = _quat_exp_components(d[3], d[4], d[5])
+    new_q = _quat_normalize_components(_quat_multiply_components(dq, q))
+    new_pos = jnp.stack([positions[..., k] + d[k] for k in range(3)], axis=-1)
+    return new_pos, jnp.stack(new_q, axis=-1)
 
 
 def propagate(
@@ -162,10 +149,13 @@ def sample_motion(
     """Move all N particles (positions (N, 3), quats (N, 4)); ``propagate`` for each.
 
     Batched over particles directly (elementwise, no transcendental calls); equals
-    ``vmap(propagate)`` with the noise ``standard_normal(key, (N, 6))`` to round-off.
+    ``vmap(propagate)`` with the noise ``prng.normal(key, (N, 6))`` to round-off.
     """
-    noise = standard_normal(key, (positions.shape[0], 6), positions.dtype)
-    return perturb_left(positions, quats, action + noise * motion_std)
+    noise = prng.normal(key, (positions.shape[0], 6), positions.dtype)
+    # noise * motion_std as a product with diag(motion_std) (exact: one non-zero term per
+    # entry): the dot materialises the draws, which XLA would otherwise recompute inside
+    # every consumer of every component.
+    return perturb_left(positions, quats, action + noise @ jnp.diag(motion_std))
 
 
 def default_motion_std(pos_m: float = 1e-4, rot_rad: float = 1e-3, dtype=jnp.float32) -> Array:

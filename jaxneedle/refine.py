@@ -473,3 +473,67 @@ __all__ = [
     "refine_track",
     "refine_window",
 ]
+
+
+# --------------------------------------------------------------------------- experiment
+
+
+def main(argv=None) -> None:
+    """``python -m jaxneedle.refine``: filter vs refined error on the paper scene."""
+    import argparse
+
+    from jaxneedle import metrics, simulator
+
+    parser = argparse.ArgumentParser(description=main.__doc__)
+    parser.add_argument("--seeds", type=int, default=10)
+    parser.add_argument("--frames", type=int, default=40)
+    parser.add_argument("--particles", type=int, default=1000)
+    parser.add_argument("--sigma", type=float, default=1.0)
+    parser.add_argument("--windows", type=int, nargs="+", default=[1, 5])
+    parser.add_argument("--skip", type=int, default=5, help="burn-in frames left out")
+    args = parser.parse_args(argv)
+    for motion in ("static", "moving"):
+        rows: dict[str, list] = {"filter": []}
+        seconds: dict[str, list] = {}
+        for seed in range(args.seeds):
+            sim = simulator.simulate(
+                scene="paper",
+                motion=motion,
+                num_frames=args.frames,
+                sigma_px=args.sigma,
+                seed=seed,
+            )
+            res = api.track(
+                sim.sequence, num_particles=args.particles, seed=seed, pixel_sigma=args.sigma
+            )
+            gt = sim.sequence.gt_pose
+            rows["filter"].append(metrics.pose_errors(res.pose, gt))
+            for w in args.windows:
+                for centred in (False, True) if w > 1 else (False,):
+                    name = f"W={w}" + (" centred" if centred else "")
+                    out, sec = refine_track(
+                        res,
+                        sim.sequence,
+                        w,
+                        centred=centred,
+                        pixel_sigma=args.sigma,
+                        return_seconds=True,
+                    )
+                    rows.setdefault(name, []).append(metrics.pose_errors(out, gt))
+                    seconds.setdefault(name, []).append(sec)
+        print(
+            f"paper scene, {motion}, sigma {args.sigma} px, N={args.particles}, "
+            f"{args.seeds} seeds x {args.frames} frames (first {args.skip} left out)"
+        )
+        for name, errs in rows.items():
+            pos = np.concatenate([e["position_mm"][args.skip :] for e in errs])
+            rot = np.concatenate([e["rotation_deg"][args.skip :] for e in errs])
+            cost = f"{1e3 * np.median(seconds[name]):7.2f} ms/frame" if name in seconds else ""
+            print(
+                f"  {name:12s} position {pos.mean():6.3f} mm (median {np.median(pos):6.3f})  "
+                f"rotation {rot.mean():6.3f} deg (median {np.median(rot):6.3f})  {cost}"
+            )
+
+
+if __name__ == "__main__":
+    main()

@@ -8,10 +8,11 @@ round-off can never select an index past the end.
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 from jax import Array, lax
 from jax.scipy.special import logsumexp
+
+from jaxneedle import prng
 
 
 def sanitize(log_weights: Array) -> Array:
@@ -54,11 +55,15 @@ def _indices_from_uniforms(log_weights: Array, u: Array) -> Array:
     u = u.astype(cdf.dtype)
     # c_i = #{j : u_j < cdf_i}: all j below the window count, none above it.
     base = jnp.clip(jnp.floor(cdf * n).astype(jnp.int32) - 2, 0, n)
-    count = base
-    for offset in range(5):
+
+    def window(offset, count):
         j = base + offset
         below = (j < n) & (u[jnp.clip(j, 0, n - 1)] < cdf)
-        count = count + below.astype(jnp.int32)
+        return count + below.astype(jnp.int32)
+
+    # A loop, not a Python unroll: its operands are materialised, so XLA does not
+    # recompute the uniforms (a hash each) inside every one of the five gathers.
+    count = lax.fori_loop(0, 5, window, base)
     count = lax.cummax(count)  # monotone even if the float cumsum is not
     hist = jnp.zeros((n + 1,), jnp.int32).at[count].add(1)
     idx = jnp.cumsum(hist[:n])
@@ -68,14 +73,14 @@ def _indices_from_uniforms(log_weights: Array, u: Array) -> Array:
 def stratified(key: Array, log_weights: Array) -> Array:
     """Stratified resampling (Kitagawa 1996): one uniform per stratum [i/N, (i+1)/N)."""
     n = log_weights.shape[0]
-    u = (jnp.arange(n, dtype=jnp.float32) + jax.random.uniform(key, (n,))) / n
+    u = (jnp.arange(n, dtype=jnp.float32) + prng.uniform(key, (n,))) / n
     return _indices_from_uniforms(log_weights, u)
 
 
 def systematic(key: Array, log_weights: Array) -> Array:
     """Systematic resampling: one shared uniform offset."""
     n = log_weights.shape[0]
-    u = (jnp.arange(n, dtype=jnp.float32) + jax.random.uniform(key, ())) / n
+    u = (jnp.arange(n, dtype=jnp.float32) + prng.uniform(key, ())) / n
     return _indices_from_uniforms(log_weights, u)
 
 

@@ -214,11 +214,14 @@ def scene_config(
     * ``"paper"``: the paper's CoppeliaSim setup.  Stereo pair of 256 x 256 px cameras
       with CoppeliaSim's default 60 deg field of view (f = 128 / tan(30 deg) ~ 221.7 px,
       principal point at the image centre (127.5, 127.5)), both looking along +z,
-      parallel, camera 1 5 mm along +x.  Needle radius 5.4 mm, 3/8 circle.  Nominal
-      centre (2.5, 0.5, 70) mm (midway between the cameras, 7 cm deep); orientation
-      ``Rz(-30 deg) Rx(-135 deg) Rz(40 deg)``: the needle normal is 45 deg from the
-      viewing axis and faces the cameras, the full circle projects to an ellipse of
-      about 32 x 27 px and the arc spans about 24 x 22 px in both images.
+      parallel, camera 1 5 mm along +x.  Needle radius 5.4 mm (the paper's), 1/2 circle.
+      Nominal centre (2.5, 0.5, 50) mm (midway between the cameras, 5 cm deep);
+      orientation ``Rz(-30 deg) Rx(-135 deg) Rz(40 deg)``: the needle normal is 45 deg
+      from the viewing axis and faces the cameras; the full circle projects to an
+      ellipse of about 48 x 36 px.  (The paper gives neither the arc nor the distance.
+      A 3/8 arc at 7 cm, ~32 px across, leaves the two-fold circle ambiguity unresolved
+      by the data in about 1 of 8 seeded static runs at sigma = 1 px: poses 80-90 deg
+      apart have the same 30-frame likelihood; the 1/2 circle at 5 cm does not.)
     * ``"mono"``: camera 0 of ``"paper"`` alone.
     * ``"hd"``: a dVRK-like stereo endoscope: 1920 x 1080 px, f = 1050 px (about 85 deg
       horizontal field of view), principal point at the centre, parallel cameras with a
@@ -244,12 +247,12 @@ def scene_config(
         raise ValueError(f"scene: expected one of {SCENES}, got {name!r}")
     if name in ("paper", "mono"):
         focal_px, width, height = 128.0 / math.tan(math.radians(30.0)), 256, 256
-        default_radius_m, depth_m = 5.4e-3, 0.07
+        default_radius_m, depth_m, default_arc_rad = 5.4e-3, 0.05, math.pi
     else:
         focal_px, width, height = 1050.0, 1920, 1080
-        default_radius_m, depth_m = 7.0e-3, 0.08
+        default_radius_m, depth_m, default_arc_rad = 7.0e-3, 0.08, 3.0 * math.pi / 4.0
     radius_m = default_radius_m if radius_m is None else float(radius_m)
-    arc_rad = 3.0 * math.pi / 4.0 if arc_rad is None else float(arc_rad)
+    arc_rad = default_arc_rad if arc_rad is None else float(arc_rad)
     if not (math.isfinite(radius_m) and radius_m > 0.0):
         raise ValueError(f"radius_m: expected a finite value > 0, got {radius_m}")
     if not (math.isfinite(arc_rad) and 0.0 < arc_rad < 2.0 * math.pi):

@@ -187,3 +187,21 @@ def make_sequence(
 def sequence() -> Sequence:
     """The default `make_sequence()` (2 cameras, 4 frames, 3 body slots)."""
     return make_sequence()
+
+
+def _enable_compilation_cache() -> None:
+    """Share XLA executables between test processes (notebook kernels, subprocesses)
+    through JAX's persistent compilation cache in the temp directory."""
+    import os
+    import tempfile
+
+    import jax
+
+    cache = os.environ.get(
+        "JAXNEEDLE_TEST_CACHE", os.path.join(tempfile.gettempdir(), "jaxneedle-xla-cache")
+    )
+    jax.config.update("jax_compilation_cache_dir", cache)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
+_enable_compilation_cache()

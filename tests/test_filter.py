@@ -224,3 +224,19 @@ def test_bad_options_rejected_before_tracing():
     ]:
         with pytest.raises(ValueError, match=field):
             jn.track(sim.sequence, **kwargs)
+
+
+def test_empty_info_matches_step_structure():
+    sim = simulate(scene="paper", motion="static", num_frames=2, seed=5, include_init_pose=True)
+    seq = sim.sequence
+    opts = api.make_options(2, "2pt+em", 16, 0)
+    scene = api.scene_from_sequence(seq)
+    frames = api.frames_from_sequence(seq)
+    state = pf.init(jax.random.key(0), api.initial_prior(seq, scene, frames, opts), opts.config)
+    shape = jax.eval_shape(
+        lambda s, f: pf.step(s, f, scene, opts.params, opts.config)[1], state, api.frame_at(frames, 0)
+    )
+    empty = pf.empty_info(jnp.float32)
+    assert jax.tree_util.tree_structure(shape) == jax.tree_util.tree_structure(empty)
+    for a, b in zip(jax.tree_util.tree_leaves(shape), jax.tree_util.tree_leaves(empty)):
+        assert a.shape == b.shape and a.dtype == b.dtype

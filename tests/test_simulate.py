@@ -266,11 +266,11 @@ def test_paper_scene():
     np.testing.assert_allclose(cfg.intrinsics[0, 0, 0], 128.0 / math.tan(math.radians(30)))
     np.testing.assert_allclose(cfg.intrinsics[:, :2, 2], 127.5)
     np.testing.assert_allclose(cfg.extrinsics[1, :3, 3], [-5e-3, 0.0, 0.0])
-    assert cfg.radius_m == 5.4e-3 and cfg.arc_rad == pytest.approx(3 * math.pi / 4)
-    # Normal 40-50 deg from the viewing axis; centre ~7 cm in front.
+    assert cfg.radius_m == 5.4e-3 and cfg.arc_rad == pytest.approx(math.pi)
+    # Normal 40-50 deg from the viewing axis; centre ~5 cm in front.
     normal = rodrigues(cfg.nominal_pose[3:])[:, 2]
     assert 40.0 <= np.degrees(np.arccos(abs(normal[2]))) <= 50.0
-    assert 0.06 < cfg.nominal_pose[2] < 0.08
+    assert 0.04 < cfg.nominal_pose[2] < 0.06
     for c in range(2):
         span = circle_extent_px(cfg, c, cfg.nominal_pose)
         assert 20.0 <= span.max() <= 60.0 and span.min() > 15.0

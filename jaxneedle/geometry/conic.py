@@ -54,12 +54,26 @@ def circle_conic_normalized(
     Uses the adjugate of ``M = [r1 r2 t]`` (rows ``r2 x t``, ``t x r1``, ``r3``), so no
     inverse is formed and the result is safe to differentiate.
     """
-    # Entry by entry (the 6 distinct ones), so that under vmap XLA fuses it all.
     r = rotation_cam_needle
-    r1 = [r[0, 0], r[1, 0], r[2, 0]]
-    r2 = [r[0, 1], r[1, 1], r[2, 1]]
-    r3 = [r[0, 2], r[1, 2], r[2, 2]]
-    t = [center_cam_m[0], center_cam_m[1], center_cam_m[2]]
+    return conic_from_entries(
+        circle_conic_entries(
+            [r[0, 0], r[1, 0], r[2, 0]],
+            [r[0, 1], r[1, 1], r[2, 1]],
+            [r[0, 2], r[1, 2], r[2, 2]],
+            [center_cam_m[0], center_cam_m[1], center_cam_m[2]],
+            radius_m,
+        )
+    )
+
+
+def circle_conic_entries(r1: list, r2: list, r3: list, t: list, radius_m: Array) -> dict:
+    """The 6 distinct entries ``{(i, j): C_ij, i <= j}`` of ``circle_conic_normalized``
+    (unit Frobenius norm, ``C_00 + C_11 >= 0``) from the columns ``r1, r2, r3`` of
+    ``R_cam_needle`` and the centre ``t``, each given as three scalars.
+
+    Scalar by scalar so that, vmapped over particles, everything stays elementwise on
+    (N,) arrays (XLA fuses it; batched (3, 3) products and slices are slow on the CPU).
+    """
     row1 = [r2[1] * t[2] - r2[2] * t[1], r2[2] * t[0] - r2[0] * t[2], r2[0] * t[1] - r2[1] * t[0]]
     row2 = [t[1] * r1[2] - t[2] * r1[1], t[2] * r1[0] - t[0] * r1[2], t[0] * r1[1] - t[1] * r1[0]]
     rr = radius_m * radius_m
@@ -68,7 +82,7 @@ def circle_conic_normalized(
         for i in range(3)
         for j in range(i, 3)
     }
-    # normalize_conic, written out: unit Frobenius norm, C[0,0] + C[1,1] >= 0.
+    # normalize_conic, written out.
     sq = (
         c[0, 0] ** 2
         + c[1, 1] ** 2
@@ -77,7 +91,12 @@ def circle_conic_normalized(
     )
     eps = _eps(c[0, 0])
     scale = jnp.where(c[0, 0] + c[1, 1] >= 0.0, 1.0, -1.0) / jnp.sqrt(jnp.maximum(sq, eps**2))
-    e = {k: v * scale for k, v in c.items()}
+    return {key: value * scale for key, value in c.items()}
+
+
+def conic_from_entries(entries: dict) -> Array:
+    """The symmetric (3, 3) conic from its entries ``{(i, j): C_ij, i <= j}``."""
+    e = entries
     return jnp.stack(
         [
             jnp.stack([e[0, 0], e[0, 1], e[0, 2]]),
@@ -177,20 +196,31 @@ def sampson_distance_normalized(
     Numerically preferable to :func:`sampson_distance` in float32 for HD images: the
     quadratic terms stay O(1).  ``grad_px = A^T grad_m`` with ``A = d m / d u``.
     """
-    # C m with m = (x, y, 1), written out (batched tiny dots are slow on the CPU).
-    x, y = point_normalized[0], point_normalized[1]
     c = conic_normalized
+    entries = {(i, j): c[i, j] for i in range(3) for j in range(i, 3)}
+    return sampson_distance_from_entries(
+        entries, point_normalized[0], point_normalized[1], intrinsics
+    )
+
+
+def sampson_distance_from_entries(
+    entries: dict, x_normalized: Array, y_normalized: Array, intrinsics: Array
+) -> Array:
+    """:func:`sampson_distance_normalized` from the conic's entries ``{(i, j): C_ij,
+    i <= j}`` and the point's two coordinates (scalar by scalar: fuses under vmap)."""
+    c, x, y = entries, x_normalized, y_normalized
+    # C m with m = (x, y, 1).
     cm0 = c[0, 0] * x + c[0, 1] * y + c[0, 2]
-    cm1 = c[1, 0] * x + c[1, 1] * y + c[1, 2]
-    cm2 = c[2, 0] * x + c[2, 1] * y + c[2, 2]
+    cm1 = c[0, 1] * x + c[1, 1] * y + c[1, 2]
+    cm2 = c[0, 2] * x + c[1, 2] * y + c[2, 2]
     f = x * cm0 + y * cm1 + cm2
-    gm = (2.0 * cm0, 2.0 * cm1)
+    gm0, gm1 = 2.0 * cm0, 2.0 * cm1
     fx, s, fy = intrinsics[0, 0], intrinsics[0, 1], intrinsics[1, 1]
     # m_x = (u - cx - s m_y) / fx, m_y = (v - cy) / fy  =>  A = [[1/fx, -s/(fx fy)], [0, 1/fy]]
-    gu = gm[0] / fx
-    gv = -gm[0] * s / (fx * fy) + gm[1] / fy
+    gu = gm0 / fx
+    gv = -gm0 * s / (fx * fy) + gm1 / fy
     g2 = gu * gu + gv * gv
-    g_safe = jnp.sqrt(jnp.maximum(g2, _eps(conic_normalized) ** 2))
+    g_safe = jnp.sqrt(jnp.maximum(g2, _eps(c[0, 0]) ** 2))
     return f / g_safe
 
 
@@ -202,12 +232,16 @@ def arc_distance_px(
     intrinsics: Array,
     px: Array,
     num_coarse: int = 9,
-    gauss_newton_steps: int = 2,
+    gauss_newton_steps: int = 3,
 ) -> Array:
     """Distance (px) from a pixel to the projected needle ARC (not the whole ellipse).
 
     A coarse search over ``num_coarse`` projected arc samples picks the start angle,
-    then Gauss-Newton steps on the arc angle, clamped to ``[0, arc]``, refine it.  Works
+    then safeguarded steps on the arc angle, clamped to ``[0, arc]``, refine it from the
+    two closest samples: each step keeps the best of (no move, Gauss-Newton, Newton,
+    half a Newton step) so the distance never grows (plain Gauss-Newton overshoots and
+    oscillates beside the tight ends of thin ellipses; Newton overshoots on long,
+    nearly straight arcs).  Within ~1e-3 px of a dense brute-force search.  Works
     edge-on too (no back-projection to the plane).  A detection beside the unseen part
     of the ellipse is far from the arc and is not rewarded.
 
@@ -228,29 +262,51 @@ def arc_distance_px(
 
     samples = proj(angles)  # (S, 2)
     d2 = jnp.sum((pts[:, None, :] - samples[None]) ** 2, axis=-1)  # (K, S)
-    phi = angles[jnp.argmin(d2, axis=1)]  # (K,)
+    # Two starts, the two closest coarse samples: a point beside a tight bend of the
+    # image arc can have two nearly equal local minima (or one at an end).
+    num_pts = pts.shape[0]
+    start = jnp.argsort(d2, axis=1)[:, :2]  # (K, 2)
+    phi = angles[start].T.reshape(-1)  # (2K,)
+    dist2 = jnp.take_along_axis(d2, start, axis=1).T.reshape(-1)
+    pts = jnp.concatenate([pts, pts])
     step_scale = arc_rad / (num_coarse - 1)
     for _ in range(gauss_newton_steps):
-        p_needle = needle_points(radius_m, phi)  # (K, 3)
+        p_needle = needle_points(radius_m, phi)  # (2K, 3)
         dp_needle = jnp.stack(
             [-radius_m * jnp.sin(phi), radius_m * jnp.cos(phi), jnp.zeros_like(phi)], axis=-1
         )
         p_cam = p_needle @ rotation_cam_needle.T + center_cam_m
         dp_cam = dp_needle @ rotation_cam_needle.T
+        ddp_cam = center_cam_m - p_cam  # second derivative of the circle point
         z = jnp.where(p_cam[:, 2] > camera.MIN_DEPTH_M, p_cam[:, 2], 1.0)
         uv, _ = camera.project(p_cam, intrinsics)
-        # d(x/z)/dphi, d(y/z)/dphi
+        # First and second derivatives of (x/z, y/z) w.r.t. phi.
         dx = (dp_cam[:, 0] * z - p_cam[:, 0] * dp_cam[:, 2]) / (z * z)
         dy = (dp_cam[:, 1] * z - p_cam[:, 1] * dp_cam[:, 2]) / (z * z)
+        dz = dp_cam[:, 2]
+        ddx = (ddp_cam[:, 0] * z - p_cam[:, 0] * ddp_cam[:, 2]) / (z * z) - 2.0 * dz * dx / z
+        ddy = (ddp_cam[:, 1] * z - p_cam[:, 1] * ddp_cam[:, 2]) / (z * z) - 2.0 * dz * dy / z
         du = intrinsics[0, 0] * dx + intrinsics[0, 1] * dy
         dv = intrinsics[1, 1] * dy
+        ddu = intrinsics[0, 0] * ddx + intrinsics[0, 1] * ddy
+        ddv = intrinsics[1, 1] * ddy
         res = uv - pts
         jtj = du * du + dv * dv
         jtr = du * res[:, 0] + dv * res[:, 1]
-        delta = -jtr / jnp.maximum(jtj, _eps(jtj))
-        delta = jnp.clip(delta, -step_scale, step_scale)
-        phi = jnp.clip(phi + delta, 0.0, arc_rad)
-    final = proj(phi)
-    dist2 = jnp.sum((final - pts) ** 2, axis=-1)
-    dist = _safe_sqrt(dist2)
+        hess = jtj + ddu * res[:, 0] + ddv * res[:, 1]
+        gn = -jtr / jnp.maximum(jtj, _eps(jtj))
+        # Where the distance is locally concave in phi, try a full step downhill instead.
+        newton = jnp.where(
+            hess > 0.0, -jtr / jnp.where(hess > 0.0, hess, 1.0), -jnp.sign(jtr) * step_scale
+        )
+        newton = jnp.clip(newton, -step_scale, step_scale)
+        steps = jnp.stack([jnp.clip(gn, -step_scale, step_scale), newton, 0.5 * newton])
+        cands = jnp.clip(phi[None] + steps, 0.0, arc_rad)
+        cost = jnp.sum((proj(cands) - pts[None]) ** 2, axis=-1)  # (3, 2K)
+        all_phi = jnp.concatenate([phi[None], cands])  # (4, 2K): stay, GN, Newton, half
+        all_cost = jnp.concatenate([jnp.sum(res * res, axis=-1)[None], cost])
+        best = jnp.argmin(all_cost, axis=0)[None]
+        phi = jnp.take_along_axis(all_phi, best, axis=0)[0]
+        dist2 = jnp.take_along_axis(all_cost, best, axis=0)[0]
+    dist = _safe_sqrt(jnp.minimum(dist2[:num_pts], dist2[num_pts:]))
     return dist[0] if single else dist

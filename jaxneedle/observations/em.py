@@ -16,7 +16,7 @@ from jax import Array
 from jaxneedle.geometry import conic
 from jaxneedle.observations import densities
 from jaxneedle.observations.params import ObsParams
-from jaxneedle.observations.view import NeedleView
+from jaxneedle.observations.view import NeedleView, conic_entries
 from jaxneedle.types import Scene
 
 
@@ -43,9 +43,10 @@ def em_log_likelihood(
     total = jnp.zeros((), view.conic_normalized.dtype)
     log_len = 0.5 * jnp.log(jnp.sum(scene.image_size**2, axis=-1))
     for c in range(points_normalized.shape[0]):
-        con, k = view.conic_normalized[c], scene.intrinsics[c]
+        entries, k = conic_entries(view, c), scene.intrinsics[c]
         for j in range(points_normalized.shape[1]):
-            d = conic.sampson_distance_normalized(con, points_normalized[c, j], k)
+            m = points_normalized[c, j]
+            d = conic.sampson_distance_from_entries(entries, m[0], m[1], k)
             ll = densities.gaussian_1d(d, params.sigma_px[c])
             if robust:
                 ll = densities.with_outliers(ll, params.outlier_prob, -log_len[c])

@@ -28,7 +28,12 @@ def point_log_likelihood(
     total = jnp.zeros((), predicted_px.dtype)
     log_area = jnp.log(scene.image_size[:, 0] * scene.image_size[:, 1])
     for c in range(predicted_px.shape[0]):
-        ll = densities.gaussian_2d(observed_px[c] - predicted_px[c], params.sigma_px[c])
+        # densities.gaussian_2d written out (a reduce over the 2 coordinates would end up
+        # in a separate, slower kernel).
+        dx = observed_px[c, 0] - predicted_px[c, 0]
+        dy = observed_px[c, 1] - predicted_px[c, 1]
+        sigma = params.sigma_px[c]
+        ll = -0.5 * (dx * dx + dy * dy) / sigma**2 - densities.LOG_2PI - 2 * jnp.log(sigma)
         if robust:
             ll = densities.with_outliers(ll, params.outlier_prob, -log_area[c])
         total = total + jnp.where(valid[c], ll, 0.0)

@@ -37,7 +37,7 @@ def needle_view(position: Array, rotation: Array, scene: Scene) -> NeedleView:
     p = [position[i] for i in range(3)]
     rot = [[rotation[i, j] for j in range(3)] for i in range(3)]
     num_cameras = scene.intrinsics.shape[0]
-    out = {name: [] for name in NeedleView._fields}
+    cams = []
     for c in range(num_cameras):
         ext = scene.extrinsics[c]
         e = [[ext[i, j] for j in range(4)] for i in range(3)]
@@ -49,15 +49,55 @@ def needle_view(position: Array, rotation: Array, scene: Scene) -> NeedleView:
         # Tail (r, 0, 0) and tip (r cos arc, r sin arc, 0) in the needle frame.
         tail_c = [r * rot_c[i][0] + ctr_c[i] for i in range(3)]
         tip_c = [tip_x * rot_c[i][0] + tip_y * rot_c[i][1] + ctr_c[i] for i in range(3)]
-        rot_arr = jnp.stack([jnp.stack(row) for row in rot_c])
-        ctr_arr = jnp.stack(ctr_c)
-        px, front = camera.project(
-            jnp.stack([ctr_arr, jnp.stack(tail_c), jnp.stack(tip_c)]), scene.intrinsics[c]
+        k = scene.intrinsics[c]
+        tail_px, tail_front = _project(tail_c, k)
+        tip_px, tip_front = _project(tip_c, k)
+        in_front = (ctr_c[2] > camera.MIN_DEPTH_M) & tail_front & tip_front
+        con = conic.circle_conic_entries(
+            [rot_c[i][0] for i in range(3)],
+            [rot_c[i][1] for i in range(3)],
+            [rot_c[i][2] for i in range(3)],
+            ctr_c,
+            r,
         )
-        out["rotation_cam"].append(rot_arr)
-        out["center_cam"].append(ctr_arr)
-        out["conic_normalized"].append(conic.circle_conic_normalized(rot_arr, ctr_arr, r))
-        out["tail_px"].append(px[1])
-        out["tip_px"].append(px[2])
-        out["in_front"].append(front[0] & front[1] & front[2])
-    return NeedleView(*(jnp.stack(out[name]) for name in NeedleView._fields))
+        cams.append((rot_c, ctr_c, con, tail_px, tip_px, in_front))
+    view = _NeedleViewWithEntries(
+        rotation_cam=jnp.stack([jnp.stack([jnp.stack(row) for row in cam[0]]) for cam in cams]),
+        center_cam=jnp.stack([jnp.stack(cam[1]) for cam in cams]),
+        conic_normalized=jnp.stack([conic.conic_from_entries(cam[2]) for cam in cams]),
+        tail_px=jnp.stack([jnp.stack(cam[3]) for cam in cams]),
+        tip_px=jnp.stack([jnp.stack(cam[4]) for cam in cams]),
+        in_front=jnp.stack([cam[5] for cam in cams]),
+    )
+    view.conic_entries = tuple(cam[2] for cam in cams)
+    return view
+
+
+class _NeedleViewWithEntries(NeedleView):
+    """A ``NeedleView`` that also keeps the conic entries as separate scalars.
+
+    A private fast path: terms that read ``conic_entries(view, c)`` instead of indexing
+    ``conic_normalized`` stay elementwise under ``vmap``, whereas XLA (CPU) recomputes
+    the whole conic inside every entry of the stacked (N, C, 3, 3) array.  Anything
+    that rebuilds the tuple (pytree round trips, ``_replace``) gets a plain
+    ``NeedleView`` back and the arrays are used; the values are the same.
+    """
+
+
+def conic_entries(view: NeedleView, camera_index: int) -> dict:
+    """``{(i, j): C_ij, i <= j}`` of ``view.conic_normalized[camera_index]``."""
+    entries = getattr(view, "conic_entries", None)
+    if entries is not None:
+        return entries[camera_index]
+    con = view.conic_normalized[camera_index]
+    return {(i, j): con[i, j] for i in range(3) for j in range(i, 3)}
+
+
+def _project(point_cam: list, intrinsics: Array) -> tuple[list, Array]:
+    """``camera.project`` of one camera-frame point given as three scalars."""
+    z = point_cam[2]
+    front = z > camera.MIN_DEPTH_M
+    z_safe = jnp.where(front, z, 1.0)
+    x, y = point_cam[0] / z_safe, point_cam[1] / z_safe
+    k = intrinsics
+    return [k[0, 0] * x + k[0, 1] * y + k[0, 2], k[1, 1] * y + k[1, 2]], front
