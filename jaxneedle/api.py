@@ -318,7 +318,7 @@ def track(
 
     Example:
       >>> import jaxneedle
-      >>> sim = jaxneedle.simulator(scene="paper", num_frames=10, seed=0)
+      >>> sim = jaxneedle.simulate(scene="paper", num_frames=10, seed=0)
       >>> result = jaxneedle.track(sim.sequence, num_particles=500)
       >>> result.pose.shape
       (10, 6)

@@ -42,6 +42,73 @@ def _unit(v: Array) -> Array:
     return v / jnp.sqrt(jnp.maximum(jnp.sum(v * v), 1e-30))
 
 
+# Cephes asinf (float32): asin(x) = x + x z P(z), z = x^2, for |x| <= 0.5.
+_ASIN_COEFFS = (4.2163199048e-2, 2.4181311049e-2, 4.5470025998e-2, 7.4953002686e-2, 1.6666752422e-1)
+# Cephes atanf (float32): atan(x) = x + x z P(z), z = x^2, for |x| <= tan(pi / 8).
+_ATAN_COEFFS = (8.05374449538e-2, -1.38776856032e-1, 1.99777106478e-1, -3.33329491539e-1)
+_TAN_PI_8 = 0.41421356237309503
+
+
+def _poly(z: Array, coeffs: tuple) -> Array:
+    p = jnp.full_like(z, coeffs[0])
+    for c in coeffs[1:]:
+        p = p * z + c
+    return p
+
+
+def _arccos(c: Array) -> Array:
+    """``arccos`` of values in [-1, 1] from multiply-adds and one sqrt (Cephes acosf).
+
+    XLA (CPU) lowers ``arccos`` / ``arctan2`` to scalar library calls, ~100 ns each;
+    this is elementwise and vectorised, with float32 accuracy.  Other dtypes use
+    ``jnp.arccos``.
+    """
+    if c.dtype != jnp.float32:
+        return jnp.arccos(c)
+    a = jnp.abs(c)
+    big = a > 0.5
+    x = jnp.where(big, jnp.sqrt(jnp.maximum(0.5 * (1.0 - a), 0.0)), a)
+    z = x * x
+    asin_x = x + x * z * _poly(z, _ASIN_COEFFS)
+    acos_abs = jnp.where(big, 2.0 * asin_x, 0.5 * jnp.pi - asin_x)  # arccos(|c|)
+    return jnp.where(c < 0.0, jnp.pi - acos_abs, acos_abs)
+
+
+def _atan_over(t: Array) -> Array:
+    """``arctan(t) / t`` for t >= 0 (1 at t = 0), float32 polynomial (Cephes atanf)."""
+    mid = t > _TAN_PI_8
+    x = jnp.where(mid, (t - 1.0) / (t + 1.0), t)
+    z = x * x
+    atan_x = x + x * z * _poly(z, _ATAN_COEFFS)
+    ratio_small = 1.0 + z * _poly(z, _ATAN_COEFFS)  # atan(t) / t for t <= tan(pi / 8)
+    t_safe = jnp.where(mid, t, 1.0)
+    return jnp.where(mid, (0.25 * jnp.pi + atan_x) / t_safe, ratio_small)
+
+
+def _log_quats(quats: Array) -> Array:
+    """(N, 3) axis-angle vectors of (N, 4) unit quaternions: ``so3.axis_angle_from_quat``
+    for every row, float32 without library calls (see ``_arccos``)."""
+    if quats.dtype != jnp.float32:
+        return jax.vmap(so3.axis_angle_from_quat)(quats)
+    sign = jnp.where(quats[:, 0] < 0.0, -1.0, 1.0)
+    w = sign * quats[:, 0]
+    v = [sign * quats[:, k] for k in (1, 2, 3)]
+    sq = v[0] * v[0] + v[1] * v[1] + v[2] * v[2]
+    n = jnp.where(sq > 0.0, jnp.sqrt(jnp.where(sq > 0.0, sq, 1.0)), 0.0)  # grad-safe at 0
+    # angle = 2 atan2(n, w); factor = angle / n.  w >= n: 2 atan(n / w) / n; else
+    # 2 (pi / 2 - atan(w / n)) / n.
+    near = w >= n
+    w_safe = jnp.where(near & (w > 0.0), w, 1.0)
+    n_safe = jnp.where(near, 1.0, n)
+    t_far = jnp.where(near, 0.0, w / n_safe)
+    factor = jnp.where(
+        near,
+        2.0 * _atan_over(n / w_safe) / w_safe,
+        2.0 * (0.5 * jnp.pi - t_far * _atan_over(t_far)) / n_safe,
+    )
+    return jnp.stack([factor * vk for vk in v], axis=-1)
+
+
 def split_modes(quats: Array, weights: Array) -> tuple[Array, Array, Array]:
     """Weighted 2-means on needle normals.
 
@@ -49,24 +116,37 @@ def split_modes(quats: Array, weights: Array) -> tuple[Array, Array, Array]:
       (in_dominant (N,) bool, dominant weight (), bimodal () bool)
     """
     n = _normals(quats)
+    nx, ny, nz = n[:, 0], n[:, 1], n[:, 2]
+
+    def dots(m):
+        return nx * m[0] + ny * m[1] + nz * m[2]
+
     m_a = n[jnp.argmax(weights)]
     # Seed B at the heaviest-mass point far from A: the particle least aligned with A
     # among those carrying non-negligible weight.
     significant = weights > 1e-4 * jnp.max(weights)
-    m_b = n[jnp.argmin(jnp.where(significant, n @ m_a, jnp.inf))]
-    for _ in range(KMEANS_ITERATIONS):
-        in_a = (n @ m_a) >= (n @ m_b)
+    m_b = n[jnp.argmin(jnp.where(significant, dots(m_a), jnp.inf))]
+
+    def cluster_sums(in_a):
+        # One reduction for both clusters' weighted normal sums and masses.
         w_a = jnp.where(in_a, weights, 0.0)
         w_b = jnp.where(in_a, 0.0, weights)
-        m_a = _unit(w_a @ n)
-        m_b = jnp.where(jnp.sum(w_b) > 0, _unit(w_b @ n), m_b)
-    in_a = (n @ m_a) >= (n @ m_b)
-    w_a = jnp.where(in_a, weights, 0.0)
-    w_b = jnp.where(in_a, 0.0, weights)
-    mass_a, mass_b = jnp.sum(w_a), jnp.sum(w_b)
+        sums = jnp.sum(
+            jnp.stack([w_a * nx, w_a * ny, w_a * nz, w_a, w_b * nx, w_b * ny, w_b * nz, w_b]),
+            axis=1,
+        )
+        return w_a, w_b, sums
+
+    for _ in range(KMEANS_ITERATIONS):
+        _, _, sums = cluster_sums(dots(m_a) >= dots(m_b))
+        m_a = _unit(sums[0:3])
+        m_b = jnp.where(sums[7] > 0, _unit(sums[4:7]), m_b)
+    in_a = dots(m_a) >= dots(m_b)
+    w_a, w_b, sums = cluster_sums(in_a)
+    mass_a, mass_b = sums[3], sums[7]
 
     def spread(w, mass, m):
-        ang2 = jnp.arccos(jnp.clip(n @ m, -1.0, 1.0)) ** 2
+        ang2 = _arccos(jnp.clip(dots(m), -1.0, 1.0)) ** 2
         return jnp.sqrt(jnp.sum(w * ang2) / jnp.maximum(mass, 1e-30))
 
     sep = jnp.arccos(jnp.clip(m_a @ m_b, -1.0, 1.0))
@@ -98,7 +178,7 @@ def weighted_estimate(positions: Array, quats: Array, log_weights: Array) -> Est
     mean_q = so3.markley_mean(quats, w)
     # Tangent-space residuals at the estimate: R_i = exp(d_i) R_mean.
     q_inv = so3.quat_conjugate(mean_q)
-    d_rot = jax.vmap(lambda q: so3.axis_angle_from_quat(so3.quat_multiply(q, q_inv)))(quats)
+    d_rot = _log_quats(jax.vmap(lambda q: so3.quat_multiply(q, q_inv))(quats))
     e = jnp.concatenate([positions - mean_pos, d_rot], axis=1)
     cov = jnp.einsum("n,ni,nj->ij", w, e, e)
     cov = 0.5 * (cov + cov.T)

@@ -18,7 +18,7 @@ from jax import Array, lax
 
 from jaxneedle.filter import Prior
 from jaxneedle.geometry import camera, circle_pose, so3
-from jaxneedle.observations import em
+from jaxneedle.observations import em, em_arc
 from jaxneedle.observations.view import needle_view
 from jaxneedle.types import Frame, Scene
 
@@ -27,44 +27,64 @@ MAX_PRIOR_STD = (0.02, 0.5)
 
 
 def frame_residuals(
-    position: Array, rotation: Array, frame: Frame, scene: Scene, sigma_px: Array
+    position: Array,
+    rotation: Array,
+    frame: Frame,
+    scene: Scene,
+    sigma_px: Array,
+    body: str = "sampson",
 ) -> Array:
     """Whitened reprojection residuals of one pose for one frame (zeros where invalid).
 
-    Tail and tip pixel residuals and Sampson distances of the body points, each divided
-    by the camera's ``sigma_px``: the residual vector of ``2pt+em``.
+    Tail and tip pixel residuals and the body points' distances, each divided by the
+    camera's ``sigma_px``: Sampson distances to the ellipse (``body="sampson"``, the
+    residual vector of ``2pt+em``) or distances to the projected arc (``body="arc"``, of
+    ``2pt+em-arc``).
     """
     view = needle_view(position, rotation, scene)
     s = sigma_px[:, None]
     r_tail = jnp.where(frame.tail_valid[:, None], (frame.tail_px - view.tail_px) / s, 0.0)
     r_tip = jnp.where(frame.tip_valid[:, None], (frame.tip_px - view.tip_px) / s, 0.0)
-    body_n = jax.vmap(camera.normalized_from_pixel)(frame.body_px, scene.intrinsics)
-    d = em.sampson_distances(view, body_n, scene)
+    if body == "arc":
+        d = em_arc.arc_distances(view, frame.body_px, scene)
+    else:
+        body_n = jax.vmap(camera.normalized_from_pixel)(frame.body_px, scene.intrinsics)
+        d = em.sampson_distances(view, body_n, scene)
     r_body = jnp.where(frame.body_valid, d / s, 0.0)
     return jnp.concatenate([r_tail.ravel(), r_tip.ravel(), r_body.ravel()])
 
 
 def window_residuals(
-    position: Array, rotation: Array, frames: Frame, scene: Scene, sigma_px: Array
+    position: Array,
+    rotation: Array,
+    frames: Frame,
+    scene: Scene,
+    sigma_px: Array,
+    body: str = "sampson",
 ) -> Array:
     """``frame_residuals`` over a window of K frames (leading axis K) whose first frame
     has the given pose; later poses follow the frames' actions (no process noise)."""
     first = jax.tree_util.tree_map(lambda a: a[0], frames)
     rest = jax.tree_util.tree_map(lambda a: a[1:], frames)
-    r0 = frame_residuals(position, rotation, first, scene, sigma_px)
+    r0 = frame_residuals(position, rotation, first, scene, sigma_px, body)
 
     def body(carry, frame):
         b, rot = carry
         b = b + frame.action[:3]
         rot = so3.exp(frame.action[3:]) @ rot
-        return (b, rot), frame_residuals(b, rot, frame, scene, sigma_px)
+        return (b, rot), frame_residuals(b, rot, frame, scene, sigma_px, body)
 
     _, rs = lax.scan(body, (position, rotation), rest)
     return jnp.concatenate([r0, rs.ravel()])
 
 
 def refine_pose(
-    pose: Array, frames: Frame, scene: Scene, sigma_px: Array, iterations: int = 15
+    pose: Array,
+    frames: Frame,
+    scene: Scene,
+    sigma_px: Array,
+    iterations: int = 15,
+    body: str = "sampson",
 ) -> tuple[Array, Array, Array]:
     """Levenberg-Marquardt on ``window_residuals`` from a starting pose.
 
@@ -77,7 +97,9 @@ def refine_pose(
     """
 
     def resid(delta, b, rot):
-        return window_residuals(b + delta[:3], so3.exp(delta[3:]) @ rot, frames, scene, sigma_px)
+        return window_residuals(
+            b + delta[:3], so3.exp(delta[3:]) @ rot, frames, scene, sigma_px, body
+        )
 
     def resid_and_jac(b, rot):
         jac, r = jax.jacfwd(lambda d: (resid(d, b, rot),) * 2, has_aux=True)(zero)
@@ -121,14 +143,17 @@ def prior_from_frames(
     sigma_px: Array,
     *,
     inflation: float = 2.0,
-    min_weight: float = 0.1,
+    min_weight: float = 0.05,
     iterations: int = 15,
 ) -> tuple[Prior, Array]:
     """Prior at the first frame of a window of K frames (leading axis K; jittable).
 
     Candidates come from the first frame's ellipses; each is refined by LM on the whole
     window (the actions chain the poses), which averages the pixel noise of K frames and
-    separates the two circle solutions.  The mixture weights use the window costs.  The
+    separates the two circle solutions.  The body points enter through their distance to
+    the projected ARC: with the Sampson (whole-ellipse) distance a 1/2-circle needle
+    turned 180 deg about its tail-tip diameter fits exactly as well (same tail, tip and
+    ellipse), so the window could not tell the two apart.  The mixture weights use the window costs.  The
     covariance is the inflated Laplace covariance of the FIRST frame alone, so the
     filter, which processes the window's frames again, does not count their information
     twice (the window only sharpens the mean and the mode choice).
@@ -139,7 +164,7 @@ def prior_from_frames(
       min_weight: floor of a candidate's mixture weight relative to the best one.
 
     Returns:
-      (prior with 2C components, ok () bool: at least one candidate exists)
+      (prior with 4C components, ok () bool: at least one candidate exists)
     """
     frame = jax.tree_util.tree_map(lambda a: a[0], frames)
     # The ellipse-specific fit: the direct fit (constant fixed to 1) returns a hyperbola on
@@ -158,8 +183,15 @@ def prior_from_frames(
         frame.body_valid,
         fit="fitzgibbon",
     )
+    # Each candidate's twin turned 180 deg about the needle's x axis (through the tail):
+    # the side of the circle the arc lies on is decided from a few noisy points and can be
+    # wrong in every camera; for a 1/2 circle the twin has the same tail, tip and ellipse.
+    flip = jnp.asarray([1.0, -1.0, -1.0], poses.dtype)  # R Rx(pi) = R diag(1, -1, -1)
+    twins = jax.vmap(lambda p: jnp.concatenate([p[:3], so3.log(so3.exp(p[3:]) * flip)]))(poses)
+    poses = jnp.concatenate([poses, twins])
+    ok = jnp.concatenate([ok, ok])
     refined, cost, jac = jax.vmap(
-        lambda p: refine_pose(p, frames, scene, sigma_px, iterations)
+        lambda p: refine_pose(p, frames, scene, sigma_px, iterations, body="arc")
     )(poses)
     n0 = frame.tail_px.size + frame.tip_px.size + frame.body_valid.size  # frame 0's rows
     hess = jnp.einsum("kri,krj->kij", jac[:, :n0], jac[:, :n0])

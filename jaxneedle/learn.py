@@ -136,15 +136,16 @@ def learn_noise(
     init_sigma_px: float = 1.0,
     learn_motion: bool = False,
     init_motion_std=None,
-    steps: int = 60,
+    steps: int = 100,
     num_particles: int = 300,
     seed: int = 0,
     *,
     model: str = "2pt+em",
     num_frames: int | None = 40,
-    learning_rate: float = 0.08,
-    average_fraction: float = 0.4,
+    learning_rate: float = 0.1,
+    average_fraction: float = 0.3,
     common_random_numbers: bool = False,
+    prior_sigma_px: float = 3.0,
 ) -> LearnResult:
     """Estimate ``sigma_px`` (and optionally the motion noise) of a sequence without
     ground truth, by stochastic gradient ascent on the particle filter's log marginal
@@ -152,8 +153,11 @@ def learn_noise(
 
     The prior over the first pose is built once, as ``jaxneedle.track`` builds it (around
     ``init_pose`` if the sequence has one, else from the first usable frame's detections
-    with ``init_sigma_px``), and is held fixed.  The loss-and-gradient function is jitted
-    once; each step runs the filter over the first ``num_frames`` frames.
+    with ``prior_sigma_px``), and is held fixed: it is part of the model whose evidence is
+    maximised, so it must not depend on the starting point, and it should be broad
+    compared with the posterior (its width only affects the first frames' evidence).
+    The loss-and-gradient function is jitted once per (config, shapes); each step runs
+    the filter over the first ``num_frames`` frames.
 
     Args:
       sequence: a ``Sequence`` or the path of a sequence ``.npz``.
@@ -167,10 +171,12 @@ def learn_noise(
         with ``common_random_numbers``).
       model: observation-model preset (must not need images).
       num_frames: frames per gradient step (the first ones); None for all.
-      learning_rate: Adam step size on the log parameters (a relative step).
+      learning_rate: initial Adam step size on the log parameters (a relative step),
+        cosine-decayed to a tenth over the steps.
       average_fraction: the result is the mean of the log-parameter iterates over this
         final fraction of the steps.
       common_random_numbers: reuse one PRNG key for every step.
+      prior_sigma_px: pixel noise used to build the prior from the detections.
 
     Returns:
       A ``LearnResult`` (learned ``sigma_px``, ``motion_std`` (2,), per-step history,
@@ -194,7 +200,7 @@ def learn_noise(
         model,
         num_particles,
         seed,
-        pixel_sigma=init_sigma_px,
+        pixel_sigma=_check_positive("prior_sigma_px", prior_sigma_px),
         motion_std=init_motion_std,
     )
     if opts.config.model.needs_images:
@@ -213,7 +219,11 @@ def learn_noise(
 
     labels = {"log_sigma_px": "learn", "log_motion_std": "learn" if learn_motion else "fixed"}
     optimizer = optax.multi_transform(
-        {"learn": optax.adam(float(learning_rate)), "fixed": optax.set_to_zero()}, labels
+        {
+            "learn": optax.adam(optax.cosine_decay_schedule(float(learning_rate), steps, 0.1)),
+            "fixed": optax.set_to_zero(),
+        },
+        labels,
     )
     opt_state = optimizer.init(theta)
     data = (prior, frames, scene, base)
@@ -262,7 +272,7 @@ def main(argv=None) -> None:
     parser.add_argument("--seeds", type=int, default=2)
     parser.add_argument("--frames", type=int, default=40)
     parser.add_argument("--particles", type=int, default=300)
-    parser.add_argument("--steps", type=int, default=60)
+    parser.add_argument("--steps", type=int, default=100)
     parser.add_argument("--motion", default="static")
     parser.add_argument("--learn-motion", action="store_true")
     args = parser.parse_args(argv)

@@ -81,31 +81,42 @@ def _frame_ll(position, rotation, frame, feats, scene, model, params) -> Array:
 
 
 def _optimise(objective, z0: Array, steps: int, optimizer: str, learning_rate: float) -> Array:
-    """Minimise ``objective`` from ``z0`` with a fixed number of optax steps."""
+    """Minimise ``objective`` from ``z0`` with a fixed number of optax steps; returns the
+    best finite point visited (so a late NaN or a non-descent step cannot lose progress)."""
     if optimizer == "lbfgs":
         opt = optax.lbfgs()
         value_and_grad = optax.value_and_grad_from_state(objective)
 
-        def body(_, carry):
-            z, state = carry
+        def update(z, state):
             value, grad = value_and_grad(z, state=state)
             updates, state = opt.update(grad, state, z, value=value, grad=grad, value_fn=objective)
-            return optax.apply_updates(z, updates), state
+            return value, updates, state
 
     else:
-        opt = optax.adam(optax.cosine_decay_schedule(learning_rate, steps))
-        grad_fn = jax.grad(objective)
+        opt = optax.adam(optax.cosine_decay_schedule(learning_rate, max(steps, 1)))
+        value_and_grad = jax.value_and_grad(objective)
 
-        def body(_, carry):
-            z, state = carry
-            g = grad_fn(z)
-            g = jnp.where(jnp.isfinite(g), g, 0.0)
-            updates, state = opt.update(g, state, z)
-            return optax.apply_updates(z, updates), state
+        def update(z, state):
+            value, grad = value_and_grad(z)
+            grad = jnp.where(jnp.isfinite(grad), grad, 0.0)
+            updates, state = opt.update(grad, state, z)
+            return value, updates, state
 
-    z, _ = lax.fori_loop(0, steps, body, (z0, opt.init(z0)))
-    better = objective(z) < objective(z0)
-    return jnp.where(better & jnp.all(jnp.isfinite(z)), z, z0)
+    def keep_best(z, value, best_z, best_value):
+        better = jnp.isfinite(value) & (value < best_value) & jnp.all(jnp.isfinite(z))
+        return jnp.where(better, z, best_z), jnp.where(better, value, best_value)
+
+    def body(_, carry):
+        z, state, best_z, best_value = carry
+        value, updates, state = update(z, state)
+        best_z, best_value = keep_best(z, value, best_z, best_value)
+        return optax.apply_updates(z, updates), state, best_z, best_value
+
+    v0 = objective(z0)
+    init = (z0, opt.init(z0), z0, jnp.where(jnp.isfinite(v0), v0, jnp.inf))
+    z, _, best_z, best_value = lax.fori_loop(0, steps, body, init)
+    best_z, _ = keep_best(z, objective(z), best_z, best_value)
+    return best_z
 
 
 def _check_optimizer(optimizer: str, steps) -> int:

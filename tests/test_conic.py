@@ -339,6 +339,11 @@ def test_major_minor_branch_when_the_origin_is_inside(x64):
     np.testing.assert_allclose(np.asarray(e.semi_axes_px), axes, rtol=1e-8)
 
 
+@jax.jit
+def _semi_axes_grad(C):
+    return jax.grad(lambda c: jnp.sum(conic.conic_to_ellipse(c)[0].semi_axes_px))(C)
+
+
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
 def test_circles_and_45_degree_ellipses_where_a_equals_c(dtype):
     """a == c: a circle (angle undefined but finite, equal axes) and ellipses at +-45
@@ -371,7 +376,7 @@ def test_circles_and_45_degree_ellipses_where_a_equals_c(dtype):
         assert angle_diff_mod_pi(float(e.angle_rad[2]), PI / 4) < tol
         assert np.all(np.isfinite(np.asarray(e.angle_rad)))
         # Gradients stay finite at the circle (the eigenvalue gap is zero there).
-        grad = jax.grad(lambda c: jnp.sum(conic.conic_to_ellipse(c)[0].semi_axes_px))(C[0])
+        grad = _semi_axes_grad(C[0])
         assert np.all(np.isfinite(np.asarray(grad)))
 
 

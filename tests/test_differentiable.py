@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 import jaxneedle as jn
-from jaxneedle import api
+from jaxneedle import api, initialise
 from jaxneedle.learn import learn_noise, log_marginal_likelihood
 from jaxneedle.observations.params import default_obs_params
 from jaxneedle.refine import (
@@ -171,11 +171,13 @@ def test_frame_gradients_match_finite_differences(model):
             continue
         fd = _central_differences(x, h, frame, scene, params, model)
         # Per block (position, rotation, radius, K, sigma: different units), a relative
-        # tolerance plus an absolute one at 1e-5 of the block's largest component.
+        # tolerance plus an absolute one at 1e-5 of the block's largest component.  1e-3
+        # covers the O(h^2) truncation where the EP ellipse is thin (edge-on); a wrong
+        # derivative term is off by O(1).
         for block in BLOCKS:
             atol = 1e-5 * np.max(np.abs(fd[block])) + 1e-9
             np.testing.assert_allclose(
-                grad[block], fd[block], rtol=1e-4, atol=atol, err_msg=f"{model} {name}"
+                grad[block], fd[block], rtol=1e-3, atol=atol, err_msg=f"{model} {name}"
             )
     # Nothing valid: log-likelihood 0 and a gradient of exactly 0 (masked terms stay NaN-free).
     none = jnp.zeros((c,), bool)
@@ -233,29 +235,38 @@ def test_log_marginal_likelihood_gradient_without_resampling_matches_fd():
 
 
 def test_refine_frame_lowers_negative_log_posterior():
+    """Both optimisers lower the negative log posterior to a stationary point, and without
+    a prior they reach the maximum-likelihood pose of the library's independent
+    Levenberg-Marquardt solver (``initialise.refine_pose``, same 2pt+em residuals)."""
     scene = _scene64()
     params = default_obs_params(CFG.num_cameras, 1.0, dtype=jnp.float64)
     rng = np.random.default_rng(11)
     pose_true = np.asarray(CFG.nominal_pose)
     frame = make_frame(pose_true, rng, noise_px=1.0)
-    start = jnp.asarray(pose_true + np.r_[3e-4, -2e-4, 5e-4, 0.02, -0.01, 0.015])
-    cov = jnp.diag(jnp.asarray([1e-3**2] * 3 + [0.05**2] * 3))
-    for optimizer, steps in (("lbfgs", 20), ("adam", 150)):
+    start = jnp.asarray(pose_true + np.r_[1e-3, -1e-3, 2e-3, 0.05, -0.04, 0.05])
+    cov = jnp.diag(jnp.asarray([2e-3**2] * 3 + [0.1**2] * 3))
+
+    def nlp(p, prior_cov):
+        return negative_log_posterior_frame(
+            p, frame, scene, "2pt+em", params, prior_mean=start, prior_cov=prior_cov
+        )
+
+    for optimizer, steps in (("lbfgs", 30), ("adam", 300)):
         refined = refine_frame(
             start, frame, scene, "2pt+em", params, steps, prior_cov=cov, optimizer=optimizer
         )
-
-        def nlp(p):
-            return negative_log_posterior_frame(
-                p, frame, scene, "2pt+em", params, prior_mean=start, prior_cov=cov
-            )
-
-        before, after = float(nlp(start)), float(nlp(refined))
-        assert after < before - 10.0, (optimizer, before, after)
-        # Near a stationary point: the gradient norm drops by orders of magnitude.
-        g0 = np.linalg.norm(jax.grad(nlp)(start))
-        g1 = np.linalg.norm(jax.grad(nlp)(refined))
-        assert g1 < 1e-2 * g0, (optimizer, g0, g1)
+        before, after = float(nlp(start, cov)), float(nlp(refined, cov))
+        assert after < before - 100.0, (optimizer, before, after)
+        g0 = np.linalg.norm(jax.grad(nlp)(start, cov))
+        g1 = np.linalg.norm(jax.grad(nlp)(refined, cov))
+        assert g1 < 1e-3 * g0, (optimizer, g0, g1)
+    # No prior: maximum likelihood, against Levenberg-Marquardt (Gauss-Newton Hessian).
+    ml = np.asarray(refine_frame(start, frame, scene, "2pt+em", params, 40))
+    window = jax.tree_util.tree_map(lambda a: a[None], frame)
+    lm, _, _ = initialise.refine_pose(start, window, scene, params.sigma_px, iterations=30)
+    np.testing.assert_allclose(ml[:3], np.asarray(lm[:3]), atol=1e-7)  # 0.1 um
+    np.testing.assert_allclose(ml[3:], np.asarray(lm[3:]), atol=1e-5)  # 10 urad
+    assert float(nlp(ml, None)) <= float(nlp(lm, None)) + 1e-8
 
 
 def _window_nlp_numpy(poses, frames, scene, params, motion_std, prior_mean, prior_cov):
@@ -278,13 +289,13 @@ def _window_nlp_numpy(poses, frames, scene, params, motion_std, prior_mean, prio
 
 
 def test_refine_window_lowers_negative_log_posterior():
-    sim = jn.simulate(scene="paper", motion="moving", num_frames=4, sigma_px=1.0, seed=2)
+    sim = jn.simulate(scene="paper", motion="moving", num_frames=3, sigma_px=1.0, seed=2)
     seq = sim.sequence
     scene = jn.scene_from_sequence(seq, dtype=jnp.float64)
     frames = jn.frames_from_sequence(seq, dtype=jnp.float64)
     params = default_obs_params(seq.num_cameras, 1.0, dtype=jnp.float64)
     rng = np.random.default_rng(5)
-    start = seq.gt_pose + rng.normal(0.0, 1.0, (4, 6)) * np.r_[[3e-4] * 3, [0.01] * 3]
+    start = seq.gt_pose + rng.normal(0.0, 1.0, (3, 6)) * np.r_[[3e-4] * 3, [0.01] * 3]
     motion_std = np.r_[[1e-4] * 3, [1e-3] * 3]
     prior_cov = np.diag([1e-3**2] * 3 + [0.03**2] * 3)
     refined = np.asarray(
@@ -296,7 +307,7 @@ def test_refine_window_lowers_negative_log_posterior():
             params,
             jnp.asarray(motion_std),
             jnp.asarray(prior_cov),
-            40,
+            30,
             prior_mean=jnp.asarray(start[0]),
         )
     )

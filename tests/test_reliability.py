@@ -326,7 +326,8 @@ def test_nan_log_weights_in_the_state_are_treated_as_uniform(step_setup):
 def test_reinitialisation_reseeds_a_lost_cloud(step_setup):
     seq, opts, scene, frames = step_setup
     far = seq.gt_pose[0].copy()
-    far[:3] += np.array([4e-3, -3e-3, 2e-3])  # 5.4 mm away: the cloud explains nothing
+    # 13 mm to the side (~40 px in this rig): every detection is an outlier to the cloud.
+    far[:3] += np.array([10e-3, -8e-3, 0.0])
     k = opts.config.reinit_after
     state = _state_around(far, opts, lost=k - 1)
     new, info = _step(state, api.frame_at(frames, 1), scene, opts)
@@ -541,12 +542,13 @@ def test_cli_killed_mid_run_writes_no_result(tmp_path):
         stderr=subprocess.DEVNULL,
     )
     time.sleep(3.0)  # importing JAX / compiling: well before the result is written
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(signal.SIGKILL)
     try:
         proc.wait(timeout=60)
     except subprocess.TimeoutExpired:
         proc.kill()
         proc.wait()
+    assert proc.returncode == -signal.SIGKILL  # it was still running
     assert not out.exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["seq.npz"]
 

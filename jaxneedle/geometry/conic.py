@@ -13,7 +13,6 @@ import jax.numpy as jnp
 from jax import Array
 
 from jaxneedle.geometry import camera
-from jaxneedle.needle import needle_points
 
 
 class Ellipse(NamedTuple):
@@ -255,28 +254,33 @@ def arc_distance_px(
     pts = px[None] if single else px
     angles = jnp.linspace(0.0, 1.0, num_coarse) * arc_rad
 
+    # Circle points in the camera frame written out elementwise (no batched (3, 3)
+    # products under vmap): p(phi) = r cos(phi) r1 + r sin(phi) r2 + t.
+    r1 = radius_m * rotation_cam_needle[:, 0]
+    r2 = radius_m * rotation_cam_needle[:, 1]
+
+    def cam_point(phi):
+        return jnp.cos(phi)[..., None] * r1 + jnp.sin(phi)[..., None] * r2 + center_cam_m
+
     def proj(phi):
-        p_needle = needle_points(radius_m, phi)
-        p_cam = p_needle @ rotation_cam_needle.T + center_cam_m
-        return camera.project(p_cam, intrinsics)[0]
+        return camera.project(cam_point(phi), intrinsics)[0]
 
     samples = proj(angles)  # (S, 2)
     d2 = jnp.sum((pts[:, None, :] - samples[None]) ** 2, axis=-1)  # (K, S)
     # Two starts, the two closest coarse samples: a point beside a tight bend of the
     # image arc can have two nearly equal local minima (or one at an end).
+    # (Elementwise selects only: sorts and gathers are slow under vmap on the CPU.)
     num_pts = pts.shape[0]
-    start = jnp.argsort(d2, axis=1)[:, :2]  # (K, 2)
-    phi = angles[start].T.reshape(-1)  # (2K,)
-    dist2 = jnp.take_along_axis(d2, start, axis=1).T.reshape(-1)
-    pts = jnp.concatenate([pts, pts])
     step_scale = arc_rad / (num_coarse - 1)
+    first = jnp.argmin(d2, axis=1)
+    d2_rest = jnp.where(jnp.arange(num_coarse) == first[:, None], jnp.inf, d2)
+    second = jnp.argmin(d2_rest, axis=1)
+    phi = jnp.concatenate([first, second]).astype(d2.dtype) * step_scale  # (2K,)
+    dist2 = jnp.concatenate([jnp.min(d2, axis=1), jnp.min(d2_rest, axis=1)])
+    pts = jnp.concatenate([pts, pts])
     for _ in range(gauss_newton_steps):
-        p_needle = needle_points(radius_m, phi)  # (2K, 3)
-        dp_needle = jnp.stack(
-            [-radius_m * jnp.sin(phi), radius_m * jnp.cos(phi), jnp.zeros_like(phi)], axis=-1
-        )
-        p_cam = p_needle @ rotation_cam_needle.T + center_cam_m
-        dp_cam = dp_needle @ rotation_cam_needle.T
+        p_cam = cam_point(phi)  # (2K, 3)
+        dp_cam = -jnp.sin(phi)[:, None] * r1 + jnp.cos(phi)[:, None] * r2
         ddp_cam = center_cam_m - p_cam  # second derivative of the circle point
         z = jnp.where(p_cam[:, 2] > camera.MIN_DEPTH_M, p_cam[:, 2], 1.0)
         uv, _ = camera.project(p_cam, intrinsics)
@@ -303,10 +307,10 @@ def arc_distance_px(
         steps = jnp.stack([jnp.clip(gn, -step_scale, step_scale), newton, 0.5 * newton])
         cands = jnp.clip(phi[None] + steps, 0.0, arc_rad)
         cost = jnp.sum((proj(cands) - pts[None]) ** 2, axis=-1)  # (3, 2K)
-        all_phi = jnp.concatenate([phi[None], cands])  # (4, 2K): stay, GN, Newton, half
-        all_cost = jnp.concatenate([jnp.sum(res * res, axis=-1)[None], cost])
-        best = jnp.argmin(all_cost, axis=0)[None]
-        phi = jnp.take_along_axis(all_phi, best, axis=0)[0]
-        dist2 = jnp.take_along_axis(all_cost, best, axis=0)[0]
+        dist2 = jnp.sum(res * res, axis=-1)  # staying put is the fallback
+        for k in range(3):
+            better = cost[k] < dist2
+            phi = jnp.where(better, cands[k], phi)
+            dist2 = jnp.where(better, cost[k], dist2)
     dist = _safe_sqrt(jnp.minimum(dist2[:num_pts], dist2[num_pts:]))
     return dist[0] if single else dist
