@@ -17,9 +17,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxneedle import contract
+from jaxneedle import contract, initialise
 from jaxneedle import filter as pf
-from jaxneedle import initialise
 from jaxneedle.contract import Sequence, TrackResult
 from jaxneedle.motion import default_motion_std
 from jaxneedle.observations import presets
@@ -499,7 +498,7 @@ def track_batch(
     start = None
     for i in range(n_chunks):
         sl = slice(i * chunk_size, (i + 1) * chunk_size)
-        fr = jax.tree_util.tree_map(lambda a: a[:, sl], frames)
+        fr = jax.tree_util.tree_map(lambda a, sl=sl: a[:, sl], frames)
         states, info = _run_batch(states, fr, masks[:, sl], scenes, opts.params, opts.config)
         if start is None:  # the first chunk compiles; time from its end
             jax.block_until_ready(info)

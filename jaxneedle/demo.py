@@ -69,7 +69,9 @@ def run_demo(
 
     steps.set_postfix_str("track")
     t0 = time.perf_counter()
-    result = api.track(detected, model="2pt+em", num_particles=particles, seed=seed, pixel_sigma=1.0)
+    result = api.track(
+        detected, model="2pt+em", num_particles=particles, seed=seed, pixel_sigma=1.0
+    )
     track_wall = time.perf_counter() - t0
     steps.update()
 

@@ -505,6 +505,7 @@ def run(
 
     def body(carry, xs):
         frame, m = xs
+
         def skip(c, f):
             return c, empty_info(c.position.dtype)
 

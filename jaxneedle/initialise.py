@@ -1,8 +1,9 @@
 """sampleInitial: the prior over the first pose.
 
 Either a Gaussian around a given ``init_pose``, or — like the paper's automatic start —
-from the detections of the first frame (optionally sharpened by a short window of frames): every camera's fitted ellipse gives two circle poses
-(``geometry.circle_pose``); each candidate is refined by Levenberg-Marquardt on that
+from the detections of the first frame, sharpened by a short window of frames: every
+camera's fitted ellipse gives two circle poses (``geometry.circle_pose``); each
+candidate is refined by Levenberg-Marquardt on that
 frame's reprojection residuals (tail, tip, Sampson distances of the body points, in all
 cameras), and the prior is a mixture of Laplace approximations (Gaussian with the
 inverse Gauss-Newton Hessian, inflated) around the refined candidates.  Both circle
@@ -130,8 +131,13 @@ def refine_pose(
         )
 
     # cost +inf: the first (lightly damped) Gauss-Newton step is always taken.
-    init = (b0, r0, jnp.asarray(1e-3, pose.dtype), jnp.asarray(jnp.inf, pose.dtype),
-            jnp.zeros((n_res, 6), pose.dtype))
+    init = (
+        b0,
+        r0,
+        jnp.asarray(1e-3, pose.dtype),
+        jnp.asarray(jnp.inf, pose.dtype),
+        jnp.zeros((n_res, 6), pose.dtype),
+    )
     b, rot, _, cost, jac = lax.fori_loop(0, iterations, body, init)
     pose_out = jnp.concatenate([b, so3.log(rot)])
     return pose_out, cost, jac
@@ -153,7 +159,8 @@ def prior_from_frames(
     separates the two circle solutions.  The body points enter through their distance to
     the projected ARC: with the Sampson (whole-ellipse) distance a 1/2-circle needle
     turned 180 deg about its tail-tip diameter fits exactly as well (same tail, tip and
-    ellipse), so the window could not tell the two apart.  The mixture weights use the window costs.  The
+    ellipse), so the window could not tell the two apart.  The mixture weights use the
+    window costs.  The
     covariance is the inflated Laplace covariance of the FIRST frame alone, so the
     filter, which processes the window's frames again, does not count their information
     twice (the window only sharpens the mean and the mode choice).
@@ -164,7 +171,7 @@ def prior_from_frames(
       min_weight: floor of a candidate's mixture weight relative to the best one.
 
     Returns:
-      (prior with 4C components, ok () bool: at least one candidate exists)
+      (prior with 2C components, ok () bool: at least one candidate exists)
     """
     frame = jax.tree_util.tree_map(lambda a: a[0], frames)
     # The ellipse-specific fit: the direct fit (constant fixed to 1) returns a hyperbola on
@@ -183,13 +190,6 @@ def prior_from_frames(
         frame.body_valid,
         fit="fitzgibbon",
     )
-    # Each candidate's twin turned 180 deg about the needle's x axis (through the tail):
-    # the side of the circle the arc lies on is decided from a few noisy points and can be
-    # wrong in every camera; for a 1/2 circle the twin has the same tail, tip and ellipse.
-    flip = jnp.asarray([1.0, -1.0, -1.0], poses.dtype)  # R Rx(pi) = R diag(1, -1, -1)
-    twins = jax.vmap(lambda p: jnp.concatenate([p[:3], so3.log(so3.exp(p[3:]) * flip)]))(poses)
-    poses = jnp.concatenate([poses, twins])
-    ok = jnp.concatenate([ok, ok])
     refined, cost, jac = jax.vmap(
         lambda p: refine_pose(p, frames, scene, sigma_px, iterations, body="arc")
     )(poses)
@@ -216,9 +216,7 @@ def prior_from_frames(
     return Prior(means=refined, chol=chol, weights=weights), any_ok
 
 
-def prior_from_frame(
-    frame: Frame, scene: Scene, sigma_px: Array, **kwargs
-) -> tuple[Prior, Array]:
+def prior_from_frame(frame: Frame, scene: Scene, sigma_px: Array, **kwargs) -> tuple[Prior, Array]:
     """``prior_from_frames`` with a window of one frame."""
     frames = jax.tree_util.tree_map(lambda a: a[None], frame)
     return prior_from_frames(frames, scene, sigma_px, **kwargs)

@@ -69,6 +69,7 @@ def log_marginal_likelihood(
     config: pf.FilterConfig,
     key: Array,
     mask: Array | None = None,
+    burn_in: int = 0,
 ) -> Array:
     """The particle filter's estimate of ``log p(o_1:T | params)`` (differentiable).
 
@@ -87,13 +88,15 @@ def log_marginal_likelihood(
       config: the static filter configuration.
       key: PRNG key (typed, ``jax.random.key``).
       mask: optional (T,) bool; False frames are skipped (padding).
+      burn_in: leave the first ``burn_in`` frames' evidence out: the conditional
+        ``log p(o_b:T | o_0:b-1, params)`` (see ``learn_noise``).
 
     Returns:
       () the log marginal likelihood estimate.
     """
     state = pf.init(key, prior, config)
     _, info = pf.run(state, frames, scene, params, config, mask)
-    return jnp.sum(info.log_evidence)
+    return jnp.sum(info.log_evidence[burn_in:])
 
 
 def _check_positive(name: str, value) -> float:
@@ -114,14 +117,14 @@ def _theta_to_params(theta: dict, base: pf.FilterParams, num_cameras: int) -> pf
     return base._replace(motion_std=motion6, obs=base.obs._replace(sigma_px=sigma))
 
 
-def _loss(theta, key, data, config):
+def _loss(theta, key, data, config, burn_in):
     prior, frames, scene, base = data
     params = _theta_to_params(theta, base, scene.intrinsics.shape[0])
-    return -log_marginal_likelihood(params, prior, frames, scene, config, key)
+    return -log_marginal_likelihood(params, prior, frames, scene, config, key, burn_in=burn_in)
 
 
 #: Compiled once per (config, shapes): repeated calls on same-size data reuse it.
-_loss_and_grad = jax.jit(jax.value_and_grad(_loss), static_argnames="config")
+_loss_and_grad = jax.jit(jax.value_and_grad(_loss), static_argnames=("config", "burn_in"))
 
 
 @functools.partial(jax.jit, static_argnames="optimizer")
@@ -146,6 +149,7 @@ def learn_noise(
     average_fraction: float = 0.3,
     common_random_numbers: bool = False,
     prior_sigma_px: float = 3.0,
+    burn_in_frames: int = 5,
 ) -> LearnResult:
     """Estimate ``sigma_px`` (and optionally the motion noise) of a sequence without
     ground truth, by stochastic gradient ascent on the particle filter's log marginal
@@ -177,6 +181,12 @@ def learn_noise(
         final fraction of the steps.
       common_random_numbers: reuse one PRNG key for every step.
       prior_sigma_px: pixel noise used to build the prior from the detections.
+      burn_in_frames: the objective leaves out the evidence of the first frames, while
+        the cloud contracts from the broad prior.  There the prior-to-posterior volume
+        ratio (~ sigma^-6) far exceeds N, the evidence estimate is dominated by its
+        downward Jensen bias, and that bias grows as sigma shrinks, which would pull
+        the estimate upwards.  The conditional likelihood of the remaining frames is a
+        consistent objective.
 
     Returns:
       A ``LearnResult`` (learned ``sigma_px``, ``motion_std`` (2,), per-step history,
@@ -195,6 +205,11 @@ def learn_noise(
     if num_frames is not None:
         num_frames = api._check_int("num_frames", num_frames, 1)
         t_total = min(t_total, num_frames)
+    burn_in_frames = api._check_int("burn_in_frames", burn_in_frames, 0)
+    if burn_in_frames >= t_total:
+        raise ValueError(
+            f"burn_in_frames: expected fewer than the {t_total} frames used, got {burn_in_frames}"
+        )
     opts = api.make_options(
         seq.num_cameras,
         model,
@@ -234,7 +249,7 @@ def learn_noise(
     for s in range(steps):
         key = base_key if common_random_numbers else jax.random.fold_in(base_key, s)
         start = time.perf_counter()
-        value, grads = _loss_and_grad(theta, key, data, config)
+        value, grads = _loss_and_grad(theta, key, data, config, burn_in_frames)
         value = float(value)
         if s > 0:
             seconds.append(time.perf_counter() - start)
@@ -275,6 +290,7 @@ def main(argv=None) -> None:
     parser.add_argument("--steps", type=int, default=100)
     parser.add_argument("--motion", default="static")
     parser.add_argument("--learn-motion", action="store_true")
+    parser.add_argument("--burn-in", type=int, default=5)
     args = parser.parse_args(argv)
     for true in args.true:
         for seed in range(args.seeds):

@@ -1,0 +1,214 @@
+"""The benchmark suite (smoke, tiny sizes; no timing assertions), the NumPy baseline as
+an independent float64 reference for the likelihood, and the fast hot-path kernels
+against their plain references (``np.searchsorted``, ``jax.random``, ``so3``, libm)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxneedle as jn
+from jaxneedle import api, bench, estimate, metrics, motion, prng, resampling
+from jaxneedle import filter as pf
+from jaxneedle.geometry import so3
+
+baseline = bench.load_numpy_baseline()
+needs_baseline = pytest.mark.skipif(baseline is None, reason="benchmarks/ not in this checkout")
+
+
+# ----------------------------------------------------------------------------- suite
+
+
+def test_suite_quick_smoke(tmp_path):
+    """``run_suite`` in quick mode (two cheap sections) writes JSON and a summary."""
+    summary = bench.run_suite(tmp_path, quick=True, sections=("recompile", "numpy_baseline"))
+    rec = json.loads((tmp_path / "recompile.json").read_text())
+    assert rec["recompiled_after_first"] == 0
+    assert [r["num_frames"] for r in rec["rows"]] == [20, 45]
+    assert all(r["ms_per_frame"] > 0 for r in rec["rows"])
+    assert rec["environment"]["jax_version"] == jax.__version__
+    assert (tmp_path / "summary.md").exists()
+    assert "recompiles for new lengths" in summary["headline"]
+    with pytest.raises(ValueError, match="sections"):
+        bench.run_suite(tmp_path, sections=("nope",))
+
+
+def test_sections_tiny(tmp_path):
+    """Every other section runs at tiny sizes and reports what its table shows."""
+    pre = bench.bench_presets(
+        ("2pt+em",), num_particles=64, num_frames=6, repeats=2, online_frames=4
+    )
+    row = pre["rows"][0]
+    assert row["recompiles"] == 0 and row["online_updates"] == 4
+    assert row["online_p99_ms"] >= row["online_p50_ms"] > 0
+    sc = bench.bench_scaling((64, 128), repeats=2)
+    assert [r["num_particles"] for r in sc["rows"]] == [64, 128]
+    assert all(r["peak_bytes"] is None or r["peak_bytes"] > 0 for r in sc["rows"])
+    ba = bench.bench_batched((2,), particles_total=128, num_frames=4, repeats=2)
+    assert ba["rows"][0]["num_particles"] == 64 and ba["rows"][0]["particle_updates_per_s"] > 0
+    br = bench.bench_breakdown(num_particles=64, repeats=2)
+    assert br["rows"][-1]["stage"] == "full step" and br["rows"][-1]["percent_of_step"] == 100.0
+    for name, result in [("presets", pre), ("scaling", sc), ("batched", ba), ("breakdown", br)]:
+        table = bench.format_table(name, result)
+        assert table.count("\n") == len(result["rows"]) + 1
+        bench.write_json(tmp_path / f"{name}.json", result)
+        assert json.loads((tmp_path / f"{name}.json").read_text())["rows"]
+
+
+# ----------------------------------------------------------------------------- baseline
+
+
+def _cloud(seq, t: int, n: int, seed: int):
+    rng = np.random.default_rng(seed)
+    pose = seq.gt_pose[t]
+    pos = pose[:3] + rng.normal(size=(n, 3)) * 1.5e-3
+    q = baseline.quat_multiply(
+        baseline.quat_from_rotvec(rng.normal(size=(n, 3)) * 0.05),
+        baseline.quat_from_rotvec(pose[3:]),
+    )
+    return pos, q
+
+
+@needs_baseline
+@pytest.mark.parametrize("scene", ["paper", "mono"])
+def test_numpy_baseline_log_likelihood_matches_jax(scene):
+    """Float64 NumPy (conic from the homography inverse) vs the float32 JAX kernels."""
+    sim = jn.simulate(scene=scene, motion="moving", num_frames=5, seed=3, include_init_pose=True)
+    seq = sim.sequence
+    pos, q = _cloud(seq, 2, 500, seed=1)
+    ll_np = baseline.log_likelihood(
+        pos, q, baseline.frame_dict(seq, 2), baseline.scene_of(seq), 1.5
+    )
+    opts = api.make_options(seq.num_cameras, "2pt+em", 500, pixel_sigma=1.5)
+    frame = api.frame_at(api.frames_from_sequence(seq), 2)
+    ll_jax, _ = jax.jit(
+        lambda p, r: pf.particle_log_likelihoods(
+            p, r, frame, api.scene_from_sequence(seq), opts.params.obs, opts.config.model
+        )
+    )(jnp.asarray(pos, jnp.float32), jnp.asarray(q, jnp.float32))
+    ll_jax = np.asarray(ll_jax, np.float64)
+    assert np.array_equal(np.isfinite(ll_np), np.isfinite(ll_jax))
+    fin = np.isfinite(ll_np)
+    assert fin.mean() > 0.9
+    np.testing.assert_allclose(ll_jax[fin], ll_np[fin], rtol=2e-5, atol=2e-3)
+
+
+@needs_baseline
+def test_numpy_baseline_tracks():
+    sim = jn.simulate(scene="paper", motion="moving", num_frames=15, seed=4, include_init_pose=True)
+    poses, seconds = baseline.track(sim.sequence, num_particles=1000, seed=0)
+    err = metrics.pose_errors(poses, sim.sequence.gt_pose)
+    assert seconds > 0 and err["position_mm"][-1] < 2.0 and err["rotation_deg"][-1] < 5.0
+
+
+# ----------------------------------------------------------------------------- hot path
+
+
+@pytest.mark.parametrize("shape", [(1,), (7, 3), (5000, 6)])
+def test_prng_matches_jax_random(shape):
+    """``prng`` reproduces ``jax.random``'s partitionable threefry streams."""
+    key = jax.random.key(11)
+    bits = jax.jit(lambda k: prng.random_bits(k, shape))(key)
+    np.testing.assert_array_equal(bits, jax.random.bits(key, shape))
+    uni = jax.jit(lambda k: prng.uniform(k, shape))(key)
+    np.testing.assert_array_equal(uni, jax.random.uniform(key, shape))
+    nor = jax.jit(lambda k: prng.normal(k, shape))(key)
+    np.testing.assert_allclose(nor, jax.random.normal(key, shape), rtol=1e-5, atol=1e-5)
+    keys = jax.random.split(key, 3)
+    batched = jax.vmap(lambda k: prng.uniform(k, shape))(keys)
+    np.testing.assert_array_equal(batched, jax.vmap(lambda k: jax.random.uniform(k, shape))(keys))
+
+
+def test_erfinv_inverts_erf():
+    x = np.concatenate([np.linspace(-0.999999, 0.999999, 20001), 1 - 2.0 ** -np.arange(1, 24)])
+    y = np.asarray(prng.erfinv(jnp.asarray(x, jnp.float32)), np.float64)
+    erf = np.vectorize(math.erf)(y)
+    assert np.max(np.abs(erf - x.astype(np.float32))) < 3e-7
+
+
+@pytest.mark.parametrize("name", ["stratified", "systematic"])
+@pytest.mark.parametrize("kind", ["normal", "peaked", "sparse", "dead"])
+def test_resampling_equals_searchsorted(name, kind):
+    """The O(N) counting resampler gives ``np.searchsorted(cummax(cdf), u)``.
+
+    The reference cdf is computed in the same compiled function; where fusion rounds it
+    differently by an ulp, a uniform sitting on a breakpoint may pick the neighbouring
+    index -- allowed only there.
+    """
+    rng = np.random.default_rng(hash((name, kind)) % 2**32)
+    resampler = resampling.get_resampler(name)
+
+    @jax.jit
+    def run(key, lw):
+        w = jnp.exp(resampling.normalize(lw)[0])
+        cdf = jnp.cumsum(w)
+        r = prng.uniform(key, (lw.shape[0],) if name == "stratified" else ())
+        u = (jnp.arange(lw.shape[0], dtype=jnp.float32) + r) / lw.shape[0]
+        return resampler(key, lw), cdf / cdf[-1], u
+
+    for n in (1, 3, 1000, 20000):
+        lw = {
+            "normal": rng.normal(size=n) * 3,
+            "peaked": np.where(np.arange(n) == n // 2, 40.0, rng.normal(size=n)),
+            "sparse": np.where(rng.random(n) < 0.9, -np.inf, rng.normal(size=n)),
+            "dead": np.full(n, -np.inf),
+        }[kind]
+        idx, cdf, u = (np.asarray(a) for a in run(jax.random.key(n), jnp.asarray(lw, jnp.float32)))
+        cdf = np.maximum.accumulate(cdf)
+        expected = np.minimum(np.searchsorted(cdf, u, side="right"), n - 1)
+        assert np.all(np.diff(idx) >= 0) and idx.min() >= 0 and idx.max() <= n - 1
+        bad = np.flatnonzero(idx != expected)
+        assert bad.size <= max(1, n // 1000)
+        for j in bad:
+            lo, hi = sorted((int(idx[j]), int(expected[j])))
+            assert np.all(np.abs(cdf[lo:hi] - u[j]) <= 4 * np.finfo(np.float32).eps)
+
+
+def test_fast_rotations_match_so3_and_libm():
+    rng = np.random.default_rng(0)
+    x = jnp.linspace(-200.0, 200.0, 200001, dtype=jnp.float32)
+    s, c, _ = motion._sincos(x)
+    xd = np.asarray(x, np.float64)
+    assert np.max(np.abs(np.asarray(s) - np.sin(xd))) < 2e-7
+    assert np.max(np.abs(np.asarray(c) - np.cos(xd))) < 2e-7
+    for scale in (1e-7, 1e-3, 0.5, 3.0):
+        om = jnp.asarray(rng.normal(size=(2000, 3)) * scale, jnp.float32)
+        np.testing.assert_allclose(
+            motion.quat_from_axis_angle_fast(om),
+            jax.vmap(so3.quat_from_axis_angle)(om),
+            atol=5e-7,
+        )
+        q = jax.vmap(so3.quat_from_axis_angle)(om) * jnp.where(
+            jnp.asarray(rng.random((2000, 1)) < 0.5), -1.0, 1.0
+        )
+        np.testing.assert_allclose(
+            estimate._log_quats(q), jax.vmap(so3.axis_angle_from_quat)(q), atol=1e-6
+        )
+    grad = jax.grad(lambda o: jnp.sum(motion.quat_from_axis_angle_fast(o)))(jnp.zeros(3))
+    assert np.all(np.isfinite(grad))
+    cos = jnp.asarray(np.linspace(-1.0, 1.0, 100001), jnp.float32)
+    np.testing.assert_allclose(
+        estimate._arccos(cos), np.arccos(np.asarray(cos, np.float64)), atol=5e-7
+    )
+
+
+def test_sample_motion_equals_propagate():
+    rng = np.random.default_rng(1)
+    n = 300
+    pos = jnp.asarray(rng.normal(size=(n, 3)) * 0.01, jnp.float32)
+    quats = jax.vmap(so3.quat_from_axis_angle)(jnp.asarray(rng.normal(size=(n, 3)), jnp.float32))
+    action = jnp.asarray(rng.normal(size=6) * 0.01, jnp.float32)
+    std = jnp.asarray([1e-4] * 3 + [1e-3] * 3, jnp.float32)
+    key = jax.random.key(2)
+    new_pos, new_q = jax.jit(motion.sample_motion)(key, pos, quats, action, std)
+    noise = prng.normal(key, (n, 6))
+    ref_pos, ref_q = jax.vmap(motion.propagate, in_axes=(0, 0, None, 0, None))(
+        pos, quats, action, noise, std
+    )
+    np.testing.assert_allclose(new_pos, ref_pos, atol=1e-7)
+    np.testing.assert_allclose(new_q, ref_q, atol=5e-7)
