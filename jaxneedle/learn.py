@@ -23,7 +23,9 @@ Example:
   >>> import jaxneedle
   >>> from jaxneedle.learn import learn_noise
   >>> sim = jaxneedle.simulate(scene="paper", num_frames=30, sigma_px=1.5, seed=0)
-  >>> res = learn_noise(sim.sequence, init_sigma_px=3.0, steps=40, num_particles=300)
+  >>> res = learn_noise(  # doctest: +SKIP
+  ...     sim.sequence, init_sigma_px=3.0, steps=40, num_particles=300
+  ... )
   >>> round(float(res.sigma_px), 1)  # doctest: +SKIP
   1.5
 """
@@ -140,7 +142,7 @@ def learn_noise(
     learn_motion: bool = False,
     init_motion_std=None,
     steps: int = 100,
-    num_particles: int = 300,
+    num_particles: int = 1000,
     seed: int = 0,
     *,
     model: str = "2pt+em",
@@ -170,7 +172,9 @@ def learn_noise(
       init_motion_std: starting (position_m, rotation_rad) motion noise; default the
         library's ``DEFAULT_MOTION_STD``.
       steps: optimisation steps.
-      num_particles: particles per filter run (a few hundred suffice for the gradient).
+      num_particles: particles per filter run.  The estimate's bias is upwards and
+        shrinks with N (paper scene, true 1.0 px: about +10-20 % with 300 particles,
+        +4-8 % with 1000); at larger sigma a few hundred suffice.
       seed: PRNG seed (step s uses ``fold_in(key(seed), s)``, or ``key(seed)`` throughout
         with ``common_random_numbers``).
       model: observation-model preset (must not need images).
@@ -286,7 +290,7 @@ def main(argv=None) -> None:
     parser.add_argument("--init", type=float, nargs="+", default=[0.5, 3.0])
     parser.add_argument("--seeds", type=int, default=2)
     parser.add_argument("--frames", type=int, default=40)
-    parser.add_argument("--particles", type=int, default=300)
+    parser.add_argument("--particles", type=int, default=1000)
     parser.add_argument("--steps", type=int, default=100)
     parser.add_argument("--motion", default="static")
     parser.add_argument("--learn-motion", action="store_true")

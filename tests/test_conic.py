@@ -478,7 +478,8 @@ def test_arc_distance_matches_brute_force():
     with jax.enable_x64(True):
         got = np.asarray(arc_distance_batch(*map(jnp.asarray, (R, ctr, r, arc, K, px))))
     np.testing.assert_allclose(got, want, rtol=0, atol=0.01)
-    got32 = arc_distance_batch(*(jnp.asarray(a, jnp.float32) for a in (R, ctr, r, arc, K, px)))
+    with jax.enable_x64(False):  # other test modules may have switched x64 on globally
+        got32 = arc_distance_batch(*(jnp.asarray(a, jnp.float32) for a in (R, ctr, r, arc, K, px)))
     assert got32.dtype == jnp.float32
     np.testing.assert_allclose(np.asarray(got32), want, rtol=0, atol=0.01)
 

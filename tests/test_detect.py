@@ -94,8 +94,12 @@ def test_body_points_are_spread_along_the_arc(detected):
     for d, t, c, arc in detected[:60]:
         if not (d.tail_valid[t, c] and np.all(d.body_valid[t, c])):
             continue
+        # Fractions of the projected arc's image length (the detector spreads its body
+        # points evenly along the curve it sees, not evenly in needle angle).
+        seg = np.linalg.norm(np.diff(arc, axis=0), axis=1)
+        length = np.concatenate([[0.0], np.cumsum(seg)])
         idx = [np.argmin(np.linalg.norm(arc - p, axis=1)) for p in d.body[t, c]]
-        fractions.append(np.asarray(idx) / (len(arc) - 1))
+        fractions.append(length[np.asarray(idx)] / length[-1])
     fractions = np.asarray(fractions)
     assert fractions.shape[0] >= 50
     assert np.all(np.diff(fractions, axis=1) > 0.1)

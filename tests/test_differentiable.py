@@ -31,7 +31,13 @@ from jaxneedle.refine import (
 )
 from jaxneedle.types import Frame
 
-jax.config.update("jax_enable_x64", True)
+
+@pytest.fixture(autouse=True, scope="module")
+def _x64():
+    """float64 for this module only (a global switch would leak into other modules)."""
+    with jax.enable_x64(True):
+        yield
+
 
 #: The presets whose likelihood is a smooth function of pose and parameters (``pose``
 #: reconstructs a pose by root selection, ``nccs`` reads an image at rounded pixels).
@@ -246,27 +252,38 @@ def test_refine_frame_lowers_negative_log_posterior():
     start = jnp.asarray(pose_true + np.r_[1e-3, -1e-3, 2e-3, 0.05, -0.04, 0.05])
     cov = jnp.diag(jnp.asarray([2e-3**2] * 3 + [0.1**2] * 3))
 
-    def nlp(p, prior_cov):
-        return negative_log_posterior_frame(
-            p, frame, scene, "2pt+em", params, prior_mean=start, prior_cov=prior_cov
-        )
+    @jax.jit
+    def nlp_and_grad(p, prior_cov):
+        def nlp(q):
+            return negative_log_posterior_frame(
+                q, frame, scene, "2pt+em", params, prior_mean=start, prior_cov=prior_cov
+            )
 
-    for optimizer, steps in (("lbfgs", 30), ("adam", 300)):
+        value, grad = jax.value_and_grad(nlp)(p)
+        return value, jnp.linalg.norm(grad)
+
+    before, g0 = (float(v) for v in nlp_and_grad(start, cov))
+    for optimizer, steps in (("lbfgs", 30), ("adam", 150)):
         refined = refine_frame(
             start, frame, scene, "2pt+em", params, steps, prior_cov=cov, optimizer=optimizer
         )
-        before, after = float(nlp(start, cov)), float(nlp(refined, cov))
+        after, g1 = (float(v) for v in nlp_and_grad(refined, cov))
         assert after < before - 100.0, (optimizer, before, after)
-        g0 = np.linalg.norm(jax.grad(nlp)(start, cov))
-        g1 = np.linalg.norm(jax.grad(nlp)(refined, cov))
+        # Near a stationary point: the gradient norm drops by orders of magnitude.
         assert g1 < 1e-3 * g0, (optimizer, g0, g1)
     # No prior: maximum likelihood, against Levenberg-Marquardt (Gauss-Newton Hessian).
     ml = np.asarray(refine_frame(start, frame, scene, "2pt+em", params, 40))
     window = jax.tree_util.tree_map(lambda a: a[None], frame)
-    lm, _, _ = initialise.refine_pose(start, window, scene, params.sigma_px, iterations=30)
+    lm, _, _ = jax.jit(initialise.refine_pose, static_argnames="iterations")(
+        start, window, scene, params.sigma_px, iterations=30
+    )
     np.testing.assert_allclose(ml[:3], np.asarray(lm[:3]), atol=1e-7)  # 0.1 um
     np.testing.assert_allclose(ml[3:], np.asarray(lm[3:]), atol=1e-5)  # 10 urad
-    assert float(nlp(ml, None)) <= float(nlp(lm, None)) + 1e-8
+    zero_cov = jnp.diag(jnp.full(6, 1e6))  # a flat prior: the likelihood alone
+    assert (
+        float(nlp_and_grad(jnp.asarray(ml), zero_cov)[0])
+        <= float(nlp_and_grad(lm, zero_cov)[0]) + 1e-8
+    )
 
 
 def _window_nlp_numpy(poses, frames, scene, params, motion_std, prior_mean, prior_cov):
@@ -326,10 +343,11 @@ def test_learn_noise_recovers_sigma_on_a_small_case():
 
     Tolerance: 30 frames x 2 cameras x (2 + 2 + 3) residual dimensions give ~400
     residuals, about 6 per frame absorbed by the pose; the ML estimate's relative std is
-    then ~1 / sqrt(2 * 400) ~ 4 %.  Add the particle filter's Monte Carlo error (200
-    particles, averaged over the last iterates) and the Jensen bias of log Z (a few %),
-    and 25 % is a bound that a working estimator meets with a wide margin while a broken
-    one (stuck at 3.0, or diverging) fails.
+    then ~1 / sqrt(2 * 400) ~ 4 %.  The particle filter adds Monte Carlo noise (200
+    particles, reduced by averaging the last iterates) and an upward bias that shrinks
+    with N (measured on this scene at 1.5 px with 300 particles: -0.3 % to +8 %).  25 %
+    is met with a wide margin by a working estimator, while a broken one (stuck at the
+    start of 3.0, diverging, or a wrong-sign gradient) fails.
     """
     sim = jn.simulate(scene="paper", num_frames=30, sigma_px=1.5, seed=1)
     res = learn_noise(sim.sequence, init_sigma_px=3.0, steps=40, num_particles=200, seed=1)

@@ -21,6 +21,10 @@ def test_notebook_executes(path, tmp_path):
         nb, timeout=300, kernel_name="python3", resources={"metadata": {"path": str(env_cwd)}}
     )
     os.environ.setdefault("MPLBACKEND", "Agg")
+    # The kernel must import this checkout's jaxneedle even when it is not installed.
+    repo = str(Path(__file__).resolve().parents[1])
+    paths = [repo] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]
+    os.environ["PYTHONPATH"] = os.pathsep.join(dict.fromkeys(paths))
     client.execute()
     errors = [
         out
