@@ -23,6 +23,9 @@ from jaxneedle.observations import em, em_arc
 from jaxneedle.observations.view import needle_view
 from jaxneedle.types import Frame, Scene
 
+#: The body-point residuals ``frame_residuals`` knows.
+BODY_RESIDUALS = ("sampson", "arc")
+
 #: Upper bound on the prior std of a refined candidate: position (m), rotation (rad).
 MAX_PRIOR_STD = (0.02, 0.5)
 
@@ -42,6 +45,8 @@ def frame_residuals(
     residual vector of ``2pt+em``) or distances to the projected arc (``body="arc"``, of
     ``2pt+em-arc``).
     """
+    if body not in BODY_RESIDUALS:
+        raise ValueError(f"body: expected one of {BODY_RESIDUALS}, got {body!r}")
     view = needle_view(position, rotation, scene)
     s = sigma_px[:, None]
     r_tail = jnp.where(frame.tail_valid[:, None], (frame.tail_px - view.tail_px) / s, 0.0)
@@ -69,13 +74,13 @@ def window_residuals(
     rest = jax.tree_util.tree_map(lambda a: a[1:], frames)
     r0 = frame_residuals(position, rotation, first, scene, sigma_px, body)
 
-    def body(carry, frame):
+    def next_frame(carry, frame):
         b, rot = carry
         b = b + frame.action[:3]
         rot = so3.exp(frame.action[3:]) @ rot
         return (b, rot), frame_residuals(b, rot, frame, scene, sigma_px, body)
 
-    _, rs = lax.scan(body, (position, rotation), rest)
+    _, rs = lax.scan(next_frame, (position, rotation), rest)
     return jnp.concatenate([r0, rs.ravel()])
 
 
@@ -111,7 +116,7 @@ def refine_pose(
     k, c, m = frames.body_valid.shape
     n_res = k * c * (4 + m)  # tail (2) + tip (2) + body (m) residuals per camera and frame
 
-    def body(_, carry):
+    def lm_iteration(_, carry):
         b, rot, lam, cost, _ = carry
         r, jac = resid_and_jac(b, rot)
         h = jac.T @ jac
@@ -138,7 +143,7 @@ def refine_pose(
         jnp.asarray(jnp.inf, pose.dtype),
         jnp.zeros((n_res, 6), pose.dtype),
     )
-    b, rot, _, cost, jac = lax.fori_loop(0, iterations, body, init)
+    b, rot, _, cost, jac = lax.fori_loop(0, iterations, lm_iteration, init)
     pose_out = jnp.concatenate([b, so3.log(rot)])
     return pose_out, cost, jac
 

@@ -126,30 +126,48 @@ def test_estimate_dominant_mode_not_average():
 
 
 def test_static_stereo_convergence_40_seeds():
-    """Issue 3 asks: 2pt+em, N=2000, sigma 1 px, static stereo paper scene, 30 frames:
-    position < 1 mm and rotation < 3 deg at the end in >= 95% of 40 seeds.
-
-    NOT MET YET: we measure 90% (36/40).  Every failure is a pose turned ~180 deg whose
-    tail, tip and ellipse coincide with the truth's (the 1/2-circle needle's look-alike):
-    2pt+em's Sampson term cannot tell the two apart, so the seeds whose first frames
-    favour the look-alike stay there.  This test guards the measured level; the issue
-    stays open for the remaining 5%.
-    """
+    """Issue 3: 2pt+em, N=2000, sigma 1 px, static stereo paper scene, 30 frames:
+    position < 1 mm and rotation < 3 deg at the end in >= 95% of 40 seeds (measured:
+    40/40).  The 1/2-circle needle has a look-alike turned 180 deg about its tail-tip
+    diameter (same tail, tip and ellipse), which 2pt+em's Sampson term cannot tell
+    apart; the automatic start separates them with arc-aware window residuals."""
     sims = [
         simulate(scene="paper", motion="static", num_frames=30, sigma_px=1.0, seed=100 + i)
         for i in range(40)
     ]
     results = jn.track_batch([s.sequence for s in sims], model="2pt+em", num_particles=2000)
-    ok, flipped = [], []
-    for s, r in zip(sims, results, strict=False):
+    ok = []
+    for s, r in zip(sims, results, strict=True):
         e = metrics.pose_errors(r.pose, s.sequence.gt_pose)
-        good = e["position_mm"][-1] < 1.0 and e["rotation_deg"][-1] < 3.0
-        ok.append(good)
-        flipped.append(not good and e["rotation_deg"][-1] > 170.0)
+        ok.append(e["position_mm"][-1] < 1.0 and e["rotation_deg"][-1] < 3.0)
         assert np.all(np.isfinite(r.pose)) and np.all(np.isfinite(r.pose_cov))
-    assert np.mean(ok) >= 0.85, f"converged in {np.mean(ok):.0%} of 40 seeds"
-    # What does not converge is the look-alike, not a lost track.
-    assert all(f for f, g in zip(flipped, ok, strict=False) if not g) or np.mean(ok) >= 0.95
+    assert np.mean(ok) >= 0.95, f"converged in {np.mean(ok):.0%} of 40 seeds"
+
+
+def test_window_residuals_use_the_requested_body_term_in_every_frame():
+    """Regression: an inner function once shadowed ``body``, so frames after the first
+    (and the whole LM refinement) silently used Sampson distances.  For the look-alike
+    pose the arc residual must be larger than the Sampson one in EVERY frame."""
+    from jaxneedle import initialise
+
+    sim = simulate(scene="paper", motion="moving", num_frames=6, sigma_px=0.5, seed=7)
+    seq = sim.sequence
+    scene, frames = api.scene_from_sequence(seq), api.frames_from_sequence(seq)
+    sigma = jnp.full((seq.num_cameras,), 0.5)
+    gt = jnp.asarray(seq.gt_pose[0], jnp.float32)
+    twin_rot = so3.exp(gt[3:]) @ jnp.diag(jnp.asarray([1.0, -1.0, -1.0]))
+    per_frame = {}
+    for body in ("sampson", "arc"):
+        r = initialise.window_residuals(gt[:3], twin_rot, frames, scene, sigma, body)
+        per_frame[body] = np.sum(np.asarray(r).reshape(6, -1) ** 2, axis=1)
+    assert np.all(per_frame["arc"] > per_frame["sampson"] + 10.0), per_frame
+    # The refinement's reported cost is the arc cost of the pose it returns.
+    pose, cost, _ = initialise.refine_pose(gt, frames, scene, sigma, iterations=3, body="arc")
+    r = initialise.window_residuals(pose[:3], so3.exp(pose[3:]), frames, scene, sigma, "arc")
+    np.testing.assert_allclose(float(cost), float(jnp.sum(r**2)), rtol=1e-3)
+    with pytest.raises(ValueError, match="body"):
+        first = jax.tree_util.tree_map(lambda a: a[0], frames)
+        initialise.frame_residuals(gt[:3], so3.exp(gt[3:]), first, scene, sigma, "ellipse")
 
 
 # ----------------------------------------------------------------------------- compilation
