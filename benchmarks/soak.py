@@ -32,7 +32,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from jaxneedle import api  # noqa: E402
+from jaxneedle import api, contract  # noqa: E402
 from jaxneedle import filter as pf  # noqa: E402
 from jaxneedle.metrics import pose_errors  # noqa: E402
 from jaxneedle.simulator import simulate  # noqa: E402
@@ -115,14 +115,7 @@ def soak_online(seq, opts_kwargs: dict, block: int) -> list[dict]:
     start, t_block = 0, time.perf_counter()
     actions = seq.actions if seq.actions is not None else np.zeros((seq.num_frames, 6))
     for t in range(seq.num_frames):
-        det = {
-            "tail": seq.tail[t],
-            "tail_valid": seq.tail_valid[t],
-            "tip": seq.tip[t],
-            "tip_valid": seq.tip_valid[t],
-            "body": seq.body[t],
-            "body_valid": seq.body_valid[t],
-        }
+        det = contract.frame_detections(seq, t)
         est = tracker.update(det, actions[t])
         poses.append(est.pose)
         status.append(est.status)

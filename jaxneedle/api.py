@@ -599,6 +599,7 @@ class Tracker:
         if self._opts.config.model.needs_images:
             raise ValueError("model: the online Tracker does not support nccs (needs images)")
         self._scene = scene_from_sequence(self._template)
+        self._no_image = np.zeros((self._template.num_cameras, 1, 1), np.dtype(DTYPE))
         self._state: pf.FilterState | None = None
         self._pending_action = np.zeros(6)
         self.frames_seen = 0
@@ -612,28 +613,49 @@ class Tracker:
         self._pending_action = np.zeros(6)
         self.frames_seen = 0
 
-    def _frame(self, detections, action) -> tuple[Sequence, Frame]:
+    def _frame(self, detections, action) -> tuple[dict, np.ndarray, Frame]:
+        """Validate one frame on the host (NumPy only: nothing is traced or transferred
+        here) and build the device-side ``Frame`` from it."""
         c, m = self._template.num_cameras, self._template.num_body
+        if not isinstance(detections, dict) and hasattr(detections, "_asdict"):
+            detections = detections._asdict()
         if not isinstance(detections, dict):
-            detections = detections._asdict() if hasattr(detections, "_asdict") else None
-        if detections is None:
             raise ValueError(
                 "detections: expected a dict or NamedTuple with tail, tail_valid, "
-                "tip, tip_valid, body, body_valid"
+                f"tip, tip_valid, body, body_valid, got {type(detections).__name__}"
             )
-        get = detections.get
+        det = contract.validate_detections(detections, c, m)
+        if action is None:
+            act = np.zeros(6)
+        else:
+            act = np.array(action, dtype=float)
+            if act.shape != (6,) or not np.all(np.isfinite(act)):
+                raise ValueError(
+                    f"action: expected 6 finite values [dx, dy, dz (m), axis-angle (rad)], "
+                    f"got shape {act.shape}"
+                    + ("" if act.shape != (6,) else " with non-finite entries")
+                )
+        dtype = np.dtype(DTYPE)
+        frame = Frame(
+            tail_px=det["tail"].astype(dtype),
+            tail_valid=det["tail_valid"],
+            tip_px=det["tip"].astype(dtype),
+            tip_valid=det["tip_valid"],
+            body_px=det["body"].astype(dtype),
+            body_valid=det["body_valid"],
+            action=act.astype(dtype),
+            image=self._no_image,
+        )
+        return det, act, frame
+
+    def _first_frame_sequence(self, det: dict, act: np.ndarray) -> Sequence:
+        """The one-frame sequence the automatic initialisation reads."""
         one = self._template._replace(
-            tail=np.asarray(get("tail", np.zeros((c, 2))), float)[None],
-            tail_valid=np.asarray(get("tail_valid", np.zeros(c, bool)))[None],
-            tip=np.asarray(get("tip", np.zeros((c, 2))), float)[None],
-            tip_valid=np.asarray(get("tip_valid", np.zeros(c, bool)))[None],
-            body=np.asarray(get("body", np.zeros((c, m, 2))), float)[None],
-            body_valid=np.asarray(get("body_valid", np.zeros((c, m), bool)))[None],
-            actions=None if action is None else np.asarray(action, float)[None],
+            **{key: value[None] for key, value in det.items()},
+            actions=act[None],
             gt_pose=None,
         )
-        one = contract.validate_sequence(one)  # shapes, NaN -> invalid
-        return one, frame_at(frames_from_sequence(one), 0)
+        return contract.validate_sequence(one)
 
     def update(self, detections, action=None) -> Estimate:
         """Fuse one frame of detections (per-camera arrays, no T axis) and an action (6,).
@@ -642,13 +664,13 @@ class Tracker:
         points) the action is accumulated and the returned estimate has status
         ``STATUS_NO_DETECTIONS`` and an infinite covariance... (pose zeros).
         """
-        one, frame = self._frame(detections, action)
+        det, act, frame = self._frame(detections, action)
         if self._state is None:
+            one = self._first_frame_sequence(det, act)
             try:
                 prior = initial_prior(one, self._scene, frames_from_sequence(one), self._opts)
             except ValueError:
-                if action is not None:
-                    self._pending_action = self._pending_action + np.asarray(action, float)
+                self._pending_action = self._pending_action + act
                 self.frames_seen += 1
                 return Estimate(
                     np.zeros(6),

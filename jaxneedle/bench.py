@@ -41,7 +41,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxneedle import api, motion, prng, resampling
+from jaxneedle import api, contract, motion, prng, resampling
 from jaxneedle import estimate as estimate_lib
 from jaxneedle import filter as pf
 from jaxneedle.observations import presets as presets_lib
@@ -212,14 +212,7 @@ def _online_latency(seq, model: str, num_particles: int, num_frames: int) -> dic
     first = None
     for i in range(num_frames + 1):
         t = i % seq.num_frames
-        detections = {
-            "tail": seq.tail[t],
-            "tail_valid": seq.tail_valid[t],
-            "tip": seq.tip[t],
-            "tip_valid": seq.tip_valid[t],
-            "body": seq.body[t],
-            "body_valid": seq.body_valid[t],
-        }
+        detections = contract.frame_detections(seq, t)
         action = seq.actions[t] if seq.actions is not None else None
         start = time.perf_counter()
         tracker.update(detections, action)
@@ -409,12 +402,12 @@ def bench_batched(
 def bench_breakdown(num_particles: int = 5000, model: str = "2pt+em", repeats: int = 20) -> dict:
     """One frame, stage by stage, each stage compiled on its own (medians of repeats).
 
-    Stages: the 6 N motion normals alone; the motion step (normals included); the
+    Stages: the 6 N motion normals alone; the motion step (normals included, with the
+    regularisation jitter owed from the last resampling folded into its noise); the
     likelihood of all particles; normalisation, evidence and ESS; the estimate (mode
     split, Markley mean, covariance); resampling indices; the resampling branch
-    (indices, gather, regularisation jitter with its 6 N normals); and the whole
-    ``filter.step``.  Separately compiled stages lose fusion across stage boundaries, so
-    their sum is near, not equal to, the step.
+    (indices and gather); and the whole ``filter.step``.  Separately compiled stages
+    lose fusion across stage boundaries, so their sum is near, not equal to, the step.
     """
     seq = _paper_sequence(8)
     opts = api.make_options(seq.num_cameras, model, num_particles)
@@ -433,7 +426,7 @@ def bench_breakdown(num_particles: int = 5000, model: str = "2pt+em", repeats: i
     lw = resampling.normalize(resampling.sanitize(lw))[0]
     cov = estimate_lib.weighted_estimate(state.position, state.quat, lw).pose_cov
     resampler = resampling.get_resampler(cfg.resampling)
-    bandwidth = pf.kernel_bandwidth(n, cfg.jitter_scale)
+    jitter = pf.jitter_covariance(cov, pf.kernel_bandwidth(n, cfg.jitter_scale))
 
     def weights(lw_prev, ll):
         lw_ = resampling.normalize(lw_prev)[0] + resampling.sanitize(ll)
@@ -442,16 +435,15 @@ def bench_breakdown(num_particles: int = 5000, model: str = "2pt+em", repeats: i
         return lw_, log_z, resampling.ess(lw_)
 
     def resample_branch(k, s, lw_):
-        k_idx, k_jit = jax.random.split(k)
-        idx = resampler(k_idx, lw_)
-        return pf.regularize(k_jit, s.position[idx], s.quat[idx], cov, bandwidth)
+        idx = resampler(k, lw_)
+        return s.position[idx], s.quat[idx]
 
     stages = [
         ("noise: 6N normals", lambda k, s: prng.normal(k, (n, 6))),
         (
-            "motion (incl. noise)",
+            "motion (incl. noise and jitter)",
             lambda k, s: motion.sample_motion(
-                k, s.position, s.quat, frame.action, params.motion_std
+                k, s.position, s.quat, frame.action, params.motion_std, jitter
             ),
         ),
         (
@@ -463,7 +455,7 @@ def bench_breakdown(num_particles: int = 5000, model: str = "2pt+em", repeats: i
         ("weights: normalise, evidence, ESS", lambda k, s: weights(s.log_weight, lw)),
         ("estimate", lambda k, s: estimate_lib.weighted_estimate(s.position, s.quat, lw)),
         ("resampling indices", lambda k, s: resampler(k, lw)),
-        ("resampling + jitter", lambda k, s: resample_branch(k, s, lw)),
+        ("resampling: indices + gather", lambda k, s: resample_branch(k, s, lw)),
         ("full step", lambda k, s: pf.step(s._replace(key=k), frame, scene, params, cfg)),
     ]
     rows = []

@@ -9,6 +9,7 @@ stderr, ``jaxneedle: error: <message>``, and exit status 2; nothing is written t
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from collections.abc import Callable, Sequence
@@ -245,7 +246,18 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 def _cmd_reproduce(args: argparse.Namespace) -> int:
     reproduce = _import("jaxneedle.experiments", "reproduce", "reproduce")
     out = Path(args.out)
-    summary = reproduce(out, quick=args.quick, progress=not args.quiet)
+    base = _import("jaxneedle.experiments", "QUICK" if args.quick else "FULL", "reproduce")
+    changes = {
+        name: value
+        for name, value in (
+            ("num_particles", args.particles),
+            ("num_trials", args.trials),
+            ("num_frames", args.frames),
+        )
+        if value is not None
+    }
+    config = dataclasses.replace(base, **changes)  # ValueError (exit 2) names the field
+    summary = reproduce(out, config=config, progress=not args.quiet)
     _summary_output(args, "reproduce", out, summary)
     return EXIT_OK
 
@@ -470,6 +482,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--out", metavar="DIR", default="results", help="output directory")
     p.add_argument("--quick", action="store_true", help="fewer runs and frames")
+    p.add_argument(
+        "--particles", type=_pos_int, default=None, metavar="N", help="particles per filter"
+    )
+    p.add_argument(
+        "--trials", type=_pos_int, default=None, metavar="K", help="seeded trials per cell"
+    )
+    p.add_argument("--frames", type=_pos_int, default=None, metavar="T", help="frames per sequence")
 
     p = add(
         "bench",

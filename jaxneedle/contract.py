@@ -398,6 +398,65 @@ def validate_sequence(seq: Sequence) -> Sequence:
     )
 
 
+#: The keys of one frame's detections (``frame_detections``, ``Tracker.update``).
+DETECTION_KEYS = ("tail", "tail_valid", "tip", "tip_valid", "body", "body_valid")
+
+
+def frame_detections(seq: Sequence, t: int) -> dict[str, np.ndarray]:
+    """Frame ``t``'s detections as the per-frame dict ``Tracker.update`` takes: ``tail``
+    (C, 2), ``tail_valid`` (C,), ``tip``, ``tip_valid``, ``body`` (C, M, 2),
+    ``body_valid`` (C, M).  Views into the sequence's arrays, not copies."""
+    return {key: getattr(seq, key)[t] for key in DETECTION_KEYS}
+
+
+def validate_detections(
+    detections: Mapping[str, Any], num_cameras: int, num_body: int
+) -> dict[str, np.ndarray]:
+    """Validates one frame's detections (no T axis) for a rig of C cameras with M body
+    slots, the per-frame form of ``validate_sequence``'s detection checks: shapes,
+    dtypes, and a pixel with a NaN or infinite coordinate counts as not detected.
+    Missing keys mean "not detected" (zeros, all invalid).
+
+    Returns:
+      float64 pixel arrays and bool masks (fresh copies), keyed as ``DETECTION_KEYS``.
+
+    Raises:
+      ContractError: naming the key, e.g. ``"body: expected shape (C, M, 2) with C=2,
+        M=3, got (2, 2)"``.
+    """
+    if not isinstance(detections, Mapping):
+        raise ContractError(
+            "detections: expected a dict with keys "
+            + ", ".join(DETECTION_KEYS)
+            + f", got {type(detections).__name__}"
+        )
+    unknown = sorted(set(detections) - set(DETECTION_KEYS))
+    if unknown:
+        raise ContractError(
+            f"detections: unknown key {unknown[0]!r} (expected {', '.join(DETECTION_KEYS)})"
+        )
+    c, m = int(num_cameras), int(num_body)
+    dims = {"C": c, "M": m}
+    get = detections.get
+    tail = _pixels("tail", get("tail", np.zeros((c, 2))), ("C", 2), dims)
+    tail_valid = _mask("tail_valid", get("tail_valid", np.zeros(c, bool)), ("C",), dims)
+    tip = _pixels("tip", get("tip", np.zeros((c, 2))), ("C", 2), dims)
+    tip_valid = _mask("tip_valid", get("tip_valid", np.zeros(c, bool)), ("C",), dims)
+    body = _pixels("body", get("body", np.zeros((c, m, 2))), ("C", "M", 2), dims)
+    body_valid = _mask("body_valid", get("body_valid", np.zeros((c, m), bool)), ("C", "M"), dims)
+    _invalidate_nonfinite(tail, tail_valid)
+    _invalidate_nonfinite(tip, tip_valid)
+    _invalidate_nonfinite(body, body_valid)
+    return {
+        "tail": tail,
+        "tail_valid": tail_valid,
+        "tip": tip,
+        "tip_valid": tip_valid,
+        "body": body,
+        "body_valid": body_valid,
+    }
+
+
 def sequence_from_arrays(arrays: Mapping[str, Any]) -> Sequence:
     """Builds and validates a `Sequence` from a key -> array mapping (e.g. an npz file).
 

@@ -22,7 +22,7 @@ from jaxneedle.geometry import so3
 MIN_MODE_SEPARATION_RAD = 0.02
 #: ... or closer than this multiple of the larger cluster's angular RMS spread.
 SEPARATION_IN_SPREADS = 4.0
-KMEANS_ITERATIONS = 4
+KMEANS_ITERATIONS = 2
 
 
 class Estimate(NamedTuple):

@@ -20,7 +20,7 @@ from jax import Array, lax
 from jax.scipy.special import logsumexp
 
 from jaxneedle import estimate as estimate_lib
-from jaxneedle import motion, prng, resampling
+from jaxneedle import motion, resampling
 from jaxneedle.geometry import so3
 from jaxneedle.observations import presets
 from jaxneedle.observations.params import ObsParams
@@ -52,7 +52,9 @@ class FilterConfig:
     #: by N(0, h^2 Sigma), Sigma the posterior covariance of the reported mode, in the
     #: tangent space.  h = ``jitter_scale`` times the optimal Gaussian-kernel bandwidth
     #: (4 / (N (d + 2)))^(1 / (d + 4)), d = 6.  Keeps duplicates apart when the
-    #: likelihood is sharp; 0 disables it.
+    #: likelihood is sharp; 0 disables it.  The jitter is folded into the next frame's
+    #: motion noise (``FilterState.jitter_cov``; one draw of 6 N normals per frame instead
+    #: of two): the resampled particles of a step's output state are still duplicates.
     jitter_scale: float = 0.5
     #: Track-loss detection: a frame is flagged ``STATUS_INCONSISTENT`` when its
     #: log-evidence lies more than this many nats per observation below the zero-residual
@@ -105,6 +107,9 @@ class FilterState(NamedTuple):
     key: Array  # PRNG key
     #: () int32 consecutive inconsistent frames (track-loss counter, see FilterConfig).
     lost_frames: Array = 0
+    #: (6, 6) regularisation jitter owed from the last resampling (zeros if none): the
+    #: next prediction adds N(0, jitter_cov) to the motion noise (see FilterConfig).
+    jitter_cov: Array | None = None
 
 
 class StepInfo(NamedTuple):
@@ -174,6 +179,7 @@ def init(key: Array, prior: Prior, config: FilterConfig) -> FilterState:
         log_weight=log_w,
         key=key,
         lost_frames=jnp.zeros((), jnp.int32),
+        jitter_cov=jnp.zeros((6, 6), positions.dtype),
     )
 
 
@@ -200,18 +206,12 @@ def kernel_bandwidth(num_particles: int, scale: float, dim: int = 6) -> float:
     return scale * (4.0 / (num_particles * (dim + 2.0))) ** (1.0 / (dim + 4.0))
 
 
-def regularize(
-    key: Array, positions: Array, quats: Array, cov: Array, bandwidth: float
-) -> tuple[Array, Array]:
-    """Jitter particles by N(0, h^2 cov) in the tangent space (left perturbation)."""
-    dtype = positions.dtype
-    c = jax.lax.stop_gradient(cov) * bandwidth**2 + jnp.eye(6, dtype=dtype) * 1e-18
-    chol = jnp.linalg.cholesky(c)
-    chol = jnp.where(jnp.all(jnp.isfinite(chol)), chol, jnp.zeros_like(chol))
-    # The product materialises the draws once (fused into their consumers, the hash
-    # would be recomputed for every output entry).
-    delta = prng.normal(key, (positions.shape[0], 6), dtype) @ chol.T
-    return motion.perturb_left(positions, quats, delta)
+def jitter_covariance(cov: Array, bandwidth: float) -> Array:
+    """The regularisation kernel's covariance h^2 cov (no gradient), or zeros when
+    ``cov`` is not finite."""
+    c = jax.lax.stop_gradient(cov) * bandwidth**2
+    c = 0.5 * (c + c.T)
+    return jnp.where(jnp.all(jnp.isfinite(c)), c, jnp.zeros_like(c))
 
 
 # --------------------------------------------------------------------------- track loss
@@ -413,8 +413,16 @@ def step(
     """One frame of Algorithm 1: predict, update, estimate, resample if needed."""
     n = config.num_particles
     key, k_motion, k_resample = jax.random.split(state.key, 3)
+    jitter_cov = state.jitter_cov
+    if jitter_cov is None:
+        jitter_cov = jnp.zeros((6, 6), state.position.dtype)
     positions, quats = motion.sample_motion(
-        k_motion, state.position, state.quat, frame.action, params.motion_std
+        k_motion,
+        state.position,
+        state.quat,
+        frame.action,
+        params.motion_std,
+        jitter_cov if config.jitter_scale > 0.0 else None,
     )
     ll, num_obs = particle_log_likelihoods(positions, quats, frame, scene, params.obs, config.model)
     ll = resampling.sanitize(ll)
@@ -446,23 +454,22 @@ def step(
     do_resample = ess < config.ess_threshold * n
     resampler = resampling.get_resampler(config.resampling)
 
+    no_jitter = jnp.zeros((6, 6), positions.dtype)
+
     def resample(args):
         pos, q, lw_ = args
-        k_idx, k_jit = jax.random.split(k_resample)
-        idx = resampler(k_idx, lw_)
+        idx = resampler(k_resample, lw_)
         new_lw = jnp.full((n,), -jnp.log(n), lw_.dtype)
         if config.stop_gradient_resampling:
             picked = lw_[idx]
             new_lw = new_lw + picked - lax.stop_gradient(picked)
-        pos, q = pos[idx], q[idx]
+        jitter = no_jitter
         if config.jitter_scale > 0.0:
-            pos, q = regularize(
-                k_jit, pos, q, est.pose_cov, kernel_bandwidth(n, config.jitter_scale)
-            )
-        return pos, q, new_lw
+            jitter = jitter_covariance(est.pose_cov, kernel_bandwidth(n, config.jitter_scale))
+        return pos[idx], q[idx], new_lw, jitter
 
-    positions, quats, lw = lax.cond(
-        do_resample, resample, lambda args: args, (positions, quats, lw)
+    positions, quats, lw, jitter_cov = lax.cond(
+        do_resample, resample, lambda args: (*args, no_jitter), (positions, quats, lw)
     )
     status = (
         jnp.where(num_obs == 0, STATUS_NO_DETECTIONS, 0)
@@ -483,7 +490,7 @@ def step(
         status=status,
         num_observations=num_obs.astype(jnp.int32),
     )
-    return FilterState(positions, quats, lw, key, lost_frames), info
+    return FilterState(positions, quats, lw, key, lost_frames, jitter_cov), info
 
 
 def run(

@@ -143,19 +143,56 @@ def propagate(
     return new_position, new_quat
 
 
+def psd_cholesky(a: Array) -> Array:
+    """Lower Cholesky factor of a small symmetric positive SEMI-definite matrix, entry by
+    entry (multiply-adds only: vectorises under ``vmap``, no LAPACK call per matrix).
+
+    A zero pivot (an axis without variance, e.g. a motion std of 0) gives a zero column
+    instead of NaN; a negative pivot (round-off) counts as zero.  NaN input gives NaN.
+    """
+    n = a.shape[-1]
+    zero = jnp.zeros((), a.dtype)
+    rows: list[list[Array]] = [[zero] * n for _ in range(n)]
+    for j in range(n):
+        d = a[j, j] - sum((rows[j][k] * rows[j][k] for k in range(j)), zero)
+        pos = d > 0.0
+        rows[j][j] = jnp.where(pos, jnp.sqrt(jnp.where(pos, d, 1.0)), jnp.where(d == d, 0.0, d))
+        inv = jnp.where(pos, 1.0 / rows[j][j], 0.0)
+        for i in range(j + 1, n):
+            s = a[i, j] - sum((rows[i][k] * rows[j][k] for k in range(j)), zero)
+            rows[i][j] = s * inv
+    return jnp.stack([jnp.stack(r) for r in rows])
+
+
 def sample_motion(
-    key: Array, positions: Array, quats: Array, action: Array, motion_std: Array
+    key: Array,
+    positions: Array,
+    quats: Array,
+    action: Array,
+    motion_std: Array,
+    extra_cov: Array | None = None,
 ) -> tuple[Array, Array]:
     """Move all N particles (positions (N, 3), quats (N, 4)); ``propagate`` for each.
 
     Batched over particles directly (elementwise, no transcendental calls); equals
     ``vmap(propagate)`` with the noise ``prng.normal(key, (N, 6))`` to round-off.
+
+    ``extra_cov`` (6, 6), optional: a further zero-mean Gaussian perturbation in the same
+    tangent coordinates, independent of the motion noise (the filter's regularisation
+    jitter owed from the last resampling): the noise is then drawn once from
+    ``N(0, diag(motion_std^2) + extra_cov)``.  For the rotation this composes the two
+    left perturbations as ``exp(a + w + j)`` rather than ``exp(a + w) exp(j)``; the
+    difference is second order (``|a + w| |j| / 2``, ~1e-6 rad at typical sizes).
     """
     noise = prng.normal(key, (positions.shape[0], 6), positions.dtype)
-    # noise * motion_std as a product with diag(motion_std) (exact: one non-zero term per
-    # entry): the dot materialises the draws, which XLA would otherwise recompute inside
-    # every consumer of every component.
-    return perturb_left(positions, quats, action + noise @ jnp.diag(motion_std))
+    if extra_cov is None:
+        scale = jnp.diag(motion_std)
+    else:
+        scale = psd_cholesky(jnp.diag(motion_std * motion_std) + extra_cov)
+    # noise @ scale^T (with diag(motion_std) exact: one non-zero term per entry): the dot
+    # also materialises the draws, which XLA would otherwise recompute inside every
+    # consumer of every component.
+    return perturb_left(positions, quats, action + noise @ scale.T)
 
 
 def default_motion_std(pos_m: float = 1e-4, rot_rad: float = 1e-3, dtype=jnp.float32) -> Array:

@@ -1,7 +1,7 @@
 """Random draws for the filter's hot path: ``jax.random``'s streams, computed faster.
 
-The filter draws ``6 N`` normals per frame for the motion noise, ``6 N`` more for the
-regularisation jitter and ``N`` uniforms for resampling.  On the CPU, JAX lowers the
+The filter draws ``6 N`` normals per frame for the motion noise (the regularisation
+jitter is folded into it) and ``N`` uniforms for resampling.  On the CPU, JAX lowers the
 threefry2x32 hash to a rolled ``while`` loop (to keep compile times down); the loop
 cannot fuse with the transform that turns bits into normals, and it dominated a frame.
 Here the same hash is written out round by round in ``jnp``, so XLA fuses hash,

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import jaxneedle as jn
-from jaxneedle import api, metrics, resampling
+from jaxneedle import api, contract, metrics, motion, resampling
 from jaxneedle import estimate as estimate_lib
 from jaxneedle import filter as pf
 from jaxneedle.geometry import so3
@@ -57,6 +57,20 @@ def test_resampling_edge_cases(name):
     assert idx.min() >= 900
     idx = np.asarray(fn(key, jnp.full((n,), -jnp.inf)))
     assert len(np.unique(idx)) == n  # uniform weights: stratified/systematic keep all
+
+
+def test_psd_cholesky_matches_numpy_and_handles_zero_axes():
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        a = rng.normal(size=(6, 6))
+        a = a @ a.T + 1e-3 * np.eye(6)
+        got = np.asarray(motion.psd_cholesky(jnp.asarray(a, jnp.float32)), np.float64)
+        want = np.linalg.cholesky(a)
+        np.testing.assert_allclose(got, want, rtol=2e-3, atol=2e-4 * np.abs(want).max())
+    # A motion std of 0 on one axis: a zero column, not NaN; NaN input stays visible.
+    a = jnp.diag(jnp.asarray([1e-8, 0.0, 1e-8, 1e-6, 1e-6, 0.0]))
+    np.testing.assert_allclose(np.asarray(motion.psd_cholesky(a)), np.sqrt(np.asarray(a)))
+    assert np.isnan(np.asarray(motion.psd_cholesky(jnp.full((6, 6), jnp.nan)))).any()
 
 
 def test_ess_from_log_weights():
@@ -187,23 +201,48 @@ def test_tracker_update_does_not_retrace():
     sim = simulate(scene="paper", motion="moving", num_frames=6, seed=3, include_init_pose=True)
     seq = sim.sequence
     tracker = jn.Tracker(seq, num_particles=64, init_pose=seq.init_pose)
-
-    def det(t):
-        return dict(
-            tail=seq.tail[t],
-            tail_valid=seq.tail_valid[t],
-            tip=seq.tip[t],
-            tip_valid=seq.tip_valid[t],
-            body=seq.body[t],
-            body_valid=seq.body_valid[t],
-        )
-
-    tracker.update(det(0), seq.actions[0])
+    tracker.update(contract.frame_detections(seq, 0), seq.actions[0])
     size = api._step._cache_size()
     for t in range(1, 6):
-        est = tracker.update(det(t), seq.actions[t])
+        est = tracker.update(contract.frame_detections(seq, t), seq.actions[t])
         assert np.all(np.isfinite(est.pose))
     assert api._step._cache_size() == size
+
+
+def test_tracker_online_equals_offline_track():
+    """Online ``Tracker.update`` frame by frame and offline ``track`` run the same step
+    on the same key stream: identical estimates."""
+    sim = simulate(scene="paper", motion="moving", num_frames=12, seed=3, include_init_pose=True)
+    seq = sim.sequence
+    offline = jn.track(seq, num_particles=128, seed=4, chunk_size=8)
+    tracker = jn.Tracker(seq, num_particles=128, seed=4, init_pose=seq.init_pose)
+    online = [tracker.update(contract.frame_detections(seq, t), seq.actions[t]) for t in range(12)]
+    np.testing.assert_allclose(np.stack([e.pose for e in online]), offline.pose, atol=1e-6)
+    np.testing.assert_allclose(np.stack([e.ess for e in online]), offline.ess, rtol=1e-5)
+
+
+def test_tracker_rejects_bad_detections_and_treats_nan_as_missing():
+    sim = simulate(scene="paper", motion="moving", num_frames=3, seed=3, include_init_pose=True)
+    seq = sim.sequence
+    tracker = jn.Tracker(seq, num_particles=64, init_pose=seq.init_pose)
+    det = contract.frame_detections(seq, 0)
+    with pytest.raises(ValueError, match=r"body: expected shape \(C, M, 2\)"):
+        tracker.update({**det, "body": det["body"][:, :2]}, seq.actions[0])
+    with pytest.raises(ValueError, match="tail_valid: expected a bool array"):
+        tracker.update({**det, "tail_valid": np.array([0.5, 1.0])}, seq.actions[0])
+    with pytest.raises(ValueError, match="unknown key 'tails'"):
+        tracker.update({**det, "tails": det["tail"]}, seq.actions[0])
+    with pytest.raises(ValueError, match="action: expected 6 finite values"):
+        tracker.update(det, np.array([0.0, 0.0, np.nan, 0.0, 0.0, 0.0]))
+    with pytest.raises(ValueError, match="detections: expected a dict"):
+        tracker.update([1, 2, 3], seq.actions[0])
+    assert tracker.frames_seen == 0  # nothing was consumed by the rejected calls
+    nan_tail = det["tail"].copy()
+    nan_tail[0] = np.nan
+    est = tracker.update({**det, "tail": nan_tail}, seq.actions[0])
+    assert np.all(np.isfinite(est.pose)) and np.all(np.isfinite(est.pose_cov))
+    est = tracker.update({}, seq.actions[1])  # nothing detected: prediction only
+    assert est.status & pf.STATUS_NO_DETECTIONS and np.all(np.isfinite(est.pose))
 
 
 # ----------------------------------------------------------------------------- bad frames

@@ -417,14 +417,7 @@ def test_online_tracker_matches_offline_and_keeps_unit_quaternions():
     tracker = api.Tracker(seq, model="robust", num_particles=N, init_pose=seq.init_pose)
     poses = []
     for t in range(T):
-        det = {
-            "tail": seq.tail[t],
-            "tail_valid": seq.tail_valid[t],
-            "tip": seq.tip[t],
-            "tip_valid": seq.tip_valid[t],
-            "body": seq.body[t],
-            "body_valid": seq.body_valid[t],
-        }
+        det = contract.frame_detections(seq, t)
         est = tracker.update(det, seq.actions[t])
         assert np.all(np.isfinite(est.pose)) and np.all(np.isfinite(est.pose_cov))
         poses.append(est.pose)

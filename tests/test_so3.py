@@ -515,3 +515,21 @@ def test_group_axioms(a, b, c):
         res = _axiom_residuals(*(jnp.asarray(x, jnp.float64) for x in (a, b, c)))
         for name, r in res.items():
             assert np.max(np.abs(np.asarray(r))) < 1e-12, name
+
+
+def test_markley_mean_equals_the_dominant_eigenvector_of_numpy_eigh(x64):
+    """The power iteration against float64 ``numpy.linalg.eigh`` on diffuse clouds
+    (random rotations, random weights) whose top two eigenvalues differ by >= 5%."""
+    rng = np.random.default_rng(17)
+    checked = 0
+    for _ in range(200):
+        q = random_quats(rng, 10)
+        w = rng.uniform(0.0, 1.0, size=10)
+        m = np.einsum("n,ni,nj->ij", w, q, q)
+        vals, vecs = np.linalg.eigh(m)
+        if vals[-2] > 0.95 * vals[-1]:
+            continue
+        checked += 1
+        got = np.asarray(markley(jnp.asarray(q), jnp.asarray(w)))
+        np.testing.assert_allclose(abs(got @ vecs[:, -1]), 1.0, atol=1e-10)
+    assert checked > 100

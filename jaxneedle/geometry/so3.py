@@ -137,16 +137,35 @@ def rotate(q: Array, v: Array) -> Array:
 
 
 def angle_between(q_a: Array, q_b: Array) -> Array:
-    """Geodesic angle (rad) between two unit quaternions (sign-invariant)."""
-    d = jnp.abs(jnp.sum(q_a * q_b))
-    return 2.0 * jnp.arccos(jnp.clip(d, 0.0, 1.0))
+    """Geodesic angle (rad) between two unit quaternions (sign-invariant).
+
+    ``2 atan2(|r_v|, |r_w|)`` of the relative quaternion ``r = q_a q_b^*``: accurate for
+    small angles too, where ``2 arccos(|q_a . q_b|)`` loses half the digits.
+    """
+    r = quat_multiply(q_a, quat_conjugate(q_b))
+    sq = jnp.sum(r[1:] ** 2)
+    norm_v = jnp.where(sq > 0.0, jnp.sqrt(jnp.where(sq > 0.0, sq, 1.0)), 0.0)
+    return 2.0 * jnp.arctan2(norm_v, jnp.abs(r[0]))
+
+
+#: Squarings of the normalised scatter matrix in ``markley_mean``: the start vector's
+#: components off the dominant eigenvector shrink as (lambda_2 / lambda_1) ** (2 ** k).
+MARKLEY_SQUARINGS = 8
 
 
 def markley_mean(quats: Array, weights: Array) -> Array:
     """Weighted rotation average (Markley et al. 2007).
 
-    The eigenvector of the largest eigenvalue of ``sum_i w_i q_i q_i^T``; invariant to
-    the sign of each quaternion, exact for symmetric clouds, well defined near pi.
+    The eigenvector of the largest eigenvalue of ``M = sum_i w_i q_i q_i^T``; invariant
+    to the sign of each quaternion, exact for symmetric clouds, well defined near pi.
+
+    The eigenvector comes from power iteration by repeated squaring (``M``, ``M^2``,
+    ..., ``M^(2^k)``, trace-normalised) applied to the heaviest particle's quaternion,
+    not from ``eigh``: multiply-adds only, so it vectorises under ``vmap`` (a batched
+    ``eigh`` on the CPU is one LAPACK call per matrix) and differentiates everywhere.
+    With ``k = 8`` the error factor is (lambda_2 / lambda_1) ** 256: float32-exact
+    unless the two top eigenvalues are within a few percent, i.e. unless the weighted
+    cloud has no well-defined mean rotation.
 
     Args:
       quats: (N, 4) unit quaternions.
@@ -156,7 +175,15 @@ def markley_mean(quats: Array, weights: Array) -> Array:
       (4,) unit quaternion with w >= 0.
     """
     m = jnp.einsum("n,ni,nj->ij", weights, quats, quats)
-    _, vecs = jnp.linalg.eigh(m)
-    q = vecs[:, -1]
+    start = quats[jnp.argmax(weights)]
+    # The start must not be orthogonal to the dominant eigenvector: use the column of M
+    # along the start (M start has a component v1 (v1 . start) lambda_1, and the start is
+    # a cloud member, so v1 . start = 0 only for a cloud with no mean).
+    v = m @ start
+    p = m / jnp.maximum(jnp.trace(m), 1e-30)
+    for _ in range(MARKLEY_SQUARINGS):
+        p = p @ p
+        p = p / jnp.maximum(jnp.trace(p), 1e-30)
+    q = p @ v
     q = jnp.where(q[0] < 0.0, -q, q)
     return quat_normalize(q)
