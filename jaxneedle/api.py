@@ -409,9 +409,7 @@ def _pad_body(seq: Sequence, m: int) -> Sequence:
 
 
 def _run_batch_impl(states, frames, masks, scenes, params, config):
-    return jax.vmap(lambda s, f, m, sc: pf.run(s, f, sc, params, config, m))(
-        states, frames, masks, scenes
-    )
+    return pf.run_batch(states, frames, scenes, params, config, masks)
 
 
 _run_batch = jax.jit(_run_batch_impl, static_argnames=("config",))
@@ -440,9 +438,10 @@ def track_batch(
     sharded over them (``jax.sharding``, see ``jaxneedle.sharding``; a batch that does
     not divide evenly is padded); results equal the single-device run to float32
     round-off.  ``seconds_per_frame`` is the batch wall time divided by the total number
-    of frames.  Under ``vmap`` the re-initialisation branch (``reinit_after`` > 0) is
-    evaluated on every frame (``lax.cond`` becomes a select): ``reinit_after=0`` is
-    faster when track loss is not a concern.
+    of frames.  The batch runs as one ``lax.scan`` over time of ``filter.step_batch``:
+    resampling is computed for every sequence on every frame (under ``vmap`` its
+    ``lax.cond`` is a select), the re-initialisation (``reinit_after`` > 0) only on the
+    frames where some sequence has lost its track.
     """
     seqs = [_load(s) for s in sequences]
     if not seqs:

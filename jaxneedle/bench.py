@@ -12,7 +12,7 @@ list of ``rows``; ``run_suite`` runs them, prints the tables and writes
   (``jaxneedle.api.compile_count()`` before / after each call).
 - ``scaling``: time per frame and peak memory (XLA's buffer assignment of the compiled
   chunk) for N from 1e2 to 1e6.
-- ``batched``: ``track_batch``'s computation (``vmap`` of ``filter.run``) for B batched
+- ``batched``: ``track_batch``'s computation (``filter.run_batch``) for B batched
   sequences at a constant N * B, in particle-updates per second (N B T / seconds).
 - ``breakdown``: one frame split into noise generation, motion, likelihood, weights,
   estimate and resampling, each compiled alone.
@@ -125,9 +125,7 @@ _run_chunk_jit = jax.jit(_run_chunk, static_argnames=("config",))
 
 
 def _run_batch(states, frames, masks, scenes, params, config):
-    return jax.vmap(lambda s, f, m, sc: pf.run(s, f, sc, params, config, m))(
-        states, frames, masks, scenes
-    )
+    return pf.run_batch(states, frames, scenes, params, config, masks)
 
 
 _run_batch_jit = jax.jit(_run_batch, static_argnames=("config",))
@@ -342,7 +340,7 @@ def bench_batched(
     """``track_batch``'s computation for B sequences of N = particles_total / B each.
 
     B sequences (``distinct_sequences`` simulated ones, repeated) are stacked and run
-    through ``vmap(filter.run)`` under ``jit`` -- exactly ``track_batch``'s compiled
+    through ``filter.run_batch`` under ``jit`` -- exactly ``track_batch``'s compiled
     chunk; the host-side preparation is left out.  Under ``vmap`` ``lax.cond`` becomes a
     select, so resampling is computed every frame.
     """

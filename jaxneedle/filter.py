@@ -344,74 +344,53 @@ def _reseed(
     )
 
 
-def _track_loss(
+def _consistency(
     lost_frames: Array,
-    positions: Array,
-    quats: Array,
-    log_weight: Array,
-    joint_log_weight: Array,
-    prev_log_weight: Array,
     log_z: Array,
     num_obs: Array,
-    key: Array,
     frame: Frame,
     scene: Scene,
     params: FilterParams,
     config: FilterConfig,
-) -> tuple[Array, Array, Array, Array, Array, Array]:
-    """The consistency test and, after ``reinit_after`` inconsistent frames in a row, the
-    re-initialisation (under ``lax.cond``: outside ``vmap`` the normal path skips it).
+) -> tuple[Array, Array]:
+    """The track-loss test: (updated consecutive-inconsistent counter, inconsistent).
 
-    ``log_weight`` is the updated, normalised cloud; ``joint_log_weight`` the unnormalised
-    ``log w_prev + log p(o | x)`` (-inf everywhere after a weight collapse) and ``log_z``
-    its log-sum (the frame's log-evidence, -inf on a collapse).  Frames without
+    ``log_z`` is the frame's log-evidence (-inf on a weight collapse).  Frames without
     detections leave the counter as it is.
-
-    Returns:
-      (positions, quats, log-weights, lost_frames, inconsistent, reinitialised)
     """
     lost_frames = jnp.asarray(lost_frames, jnp.int32)
     if not has_reference(config.model):
-        false = jnp.zeros((), bool)
-        return positions, quats, log_weight, lost_frames, false, false
+        return lost_frames, jnp.zeros((), bool)
     reference = reference_log_likelihood(frame, scene, params.obs, config.model)
     deficit = evidence_deficit(lax.stop_gradient(log_z), reference, num_obs)
     inconsistent = (num_obs > 0) & (deficit > config.inconsistency_nats)
     lost_frames = jnp.where(inconsistent, lost_frames + 1, jnp.where(num_obs > 0, 0, lost_frames))
-    if config.reinit_after == 0:
-        return positions, quats, log_weight, lost_frames, inconsistent, jnp.zeros((), bool)
-
-    def reseed(args):
-        pos, q, lw = args
-        return _reseed(
-            jax.random.fold_in(key, 1),
-            pos,
-            q,
-            lw,
-            joint_log_weight,
-            prev_log_weight,
-            frame,
-            scene,
-            params,
-            config,
-            num_obs,
-        )
-
-    def keep(args):
-        return (*args, jnp.zeros((), bool))
-
-    positions, quats, log_weight, reinit = lax.cond(
-        lost_frames >= config.reinit_after, reseed, keep, (positions, quats, log_weight)
-    )
-    lost_frames = jnp.where(reinit, 0, lost_frames)
-    return positions, quats, log_weight, lost_frames, inconsistent, reinit
+    return lost_frames, inconsistent
 
 
-def step(
+class _Updated(NamedTuple):
+    """A frame half done: predicted, weighted and tested for track loss (``_update``);
+    then, optionally, re-seeded (``_apply_reseed``) and finished (``_finish``)."""
+
+    positions: Array
+    quats: Array
+    log_weight: Array  # normalised, after the update (the prediction's on a collapse)
+    joint_log_weight: Array  # log w_prev + log p(o | x), unnormalised
+    prev_log_weight: Array
+    log_evidence: Array  # 0 on a collapse
+    collapse: Array
+    num_obs: Array
+    lost_frames: Array
+    inconsistent: Array
+    reinit: Array
+    key: Array  # the next state's key
+    k_resample: Array
+
+
+def _update(
     state: FilterState, frame: Frame, scene: Scene, params: FilterParams, config: FilterConfig
-) -> tuple[FilterState, StepInfo]:
-    """One frame of Algorithm 1: predict, update, estimate, resample if needed."""
-    n = config.num_particles
+) -> _Updated:
+    """sampleMotion, probObsModel, normalizeWeights and the track-loss test."""
     key, k_motion, k_resample = jax.random.split(state.key, 3)
     jitter_cov = state.jitter_cov
     if jitter_cov is None:
@@ -427,38 +406,74 @@ def step(
     ll, num_obs = particle_log_likelihoods(positions, quats, frame, scene, params.obs, config.model)
     ll = resampling.sanitize(ll)
     lw_prev, _ = resampling.normalize(state.log_weight)
-    lw = lw_prev + ll
-    log_z = logsumexp(lw)
+    joint = lw_prev + ll
+    log_z = logsumexp(joint)
     collapse = ~jnp.isfinite(log_z)
-    lw = jnp.where(collapse, lw_prev, lw)
-    log_evidence = jnp.where(collapse, 0.0, log_z)
+    lw = jnp.where(collapse, lw_prev, joint)
     lw = lw - logsumexp(lw)
-    positions, quats, lw, lost_frames, inconsistent, reinit = _track_loss(
-        state.lost_frames,
-        positions,
-        quats,
-        lw,
-        lw_prev + ll,
-        lw_prev,
-        log_z,
-        num_obs,
-        k_resample,
+    lost_frames, inconsistent = _consistency(
+        state.lost_frames, log_z, num_obs, frame, scene, params, config
+    )
+    return _Updated(
+        positions=positions,
+        quats=quats,
+        log_weight=lw,
+        joint_log_weight=joint,
+        prev_log_weight=lw_prev,
+        log_evidence=jnp.where(collapse, 0.0, log_z),
+        collapse=collapse,
+        num_obs=num_obs,
+        lost_frames=lost_frames,
+        inconsistent=inconsistent,
+        reinit=jnp.zeros((), bool),
+        key=key,
+        k_resample=k_resample,
+    )
+
+
+def _needs_reseed(u: _Updated, config: FilterConfig) -> Array:
+    return u.lost_frames >= config.reinit_after
+
+
+def _apply_reseed(
+    u: _Updated, frame: Frame, scene: Scene, params: FilterParams, config: FilterConfig
+) -> _Updated:
+    """The re-initialisation attempt (``_reseed``) for a cloud found lost."""
+    positions, quats, lw, accept = _reseed(
+        jax.random.fold_in(u.k_resample, 1),
+        u.positions,
+        u.quats,
+        u.log_weight,
+        u.joint_log_weight,
+        u.prev_log_weight,
         frame,
         scene,
         params,
         config,
+        u.num_obs,
+    )
+    return u._replace(
+        positions=positions,
+        quats=quats,
+        log_weight=lw,
+        lost_frames=jnp.where(accept, 0, u.lost_frames),
+        reinit=accept,
     )
 
+
+def _finish(u: _Updated, config: FilterConfig) -> tuple[FilterState, StepInfo]:
+    """The estimate, effectiveParticles and resampling (with the jitter it owes)."""
+    n = config.num_particles
+    positions, quats, lw = u.positions, u.quats, u.log_weight
     est = estimate_lib.weighted_estimate(positions, quats, lw)
     ess = resampling.ess(lw)
     do_resample = ess < config.ess_threshold * n
     resampler = resampling.get_resampler(config.resampling)
-
     no_jitter = jnp.zeros((6, 6), positions.dtype)
 
     def resample(args):
         pos, q, lw_ = args
-        idx = resampler(k_resample, lw_)
+        idx = resampler(u.k_resample, lw_)
         new_lw = jnp.full((n,), -jnp.log(n), lw_.dtype)
         if config.stop_gradient_resampling:
             picked = lw_[idx]
@@ -472,25 +487,79 @@ def step(
         do_resample, resample, lambda args: (*args, no_jitter), (positions, quats, lw)
     )
     status = (
-        jnp.where(num_obs == 0, STATUS_NO_DETECTIONS, 0)
-        | jnp.where(collapse, STATUS_WEIGHT_COLLAPSE, 0)
+        jnp.where(u.num_obs == 0, STATUS_NO_DETECTIONS, 0)
+        | jnp.where(u.collapse, STATUS_WEIGHT_COLLAPSE, 0)
         | jnp.where(do_resample, STATUS_RESAMPLED, 0)
         | jnp.where(est.bimodal, STATUS_BIMODAL, 0)
         | jnp.where(ess < 0.01 * n, STATUS_LOW_ESS, 0)
-        | jnp.where(reinit, STATUS_REINITIALISED, 0)
-        | jnp.where(inconsistent, STATUS_INCONSISTENT, 0)
+        | jnp.where(u.reinit, STATUS_REINITIALISED, 0)
+        | jnp.where(u.inconsistent, STATUS_INCONSISTENT, 0)
     ).astype(jnp.int32)
     info = StepInfo(
         pose=est.pose,
         pose_cov=est.pose_cov,
         ess=ess,
-        log_evidence=log_evidence,
+        log_evidence=u.log_evidence,
         mode_weight=est.mode_weight,
         resampled=do_resample,
         status=status,
-        num_observations=num_obs.astype(jnp.int32),
+        num_observations=u.num_obs.astype(jnp.int32),
     )
-    return FilterState(positions, quats, lw, key, lost_frames, jitter_cov), info
+    state = FilterState(positions, quats, lw, u.key, u.lost_frames, jitter_cov)
+    return state, info
+
+
+def step(
+    state: FilterState, frame: Frame, scene: Scene, params: FilterParams, config: FilterConfig
+) -> tuple[FilterState, StepInfo]:
+    """One frame of Algorithm 1: predict, update, (re-initialise if the track is lost),
+    estimate, resample if needed."""
+    u = _update(state, frame, scene, params, config)
+    if config.reinit_after > 0:
+        u = lax.cond(
+            _needs_reseed(u, config),
+            lambda u_: _apply_reseed(u_, frame, scene, params, config),
+            lambda u_: u_,
+            u,
+        )
+    return _finish(u, config)
+
+
+def _where_batch(pred: Array, a, b):
+    """Per-sequence select between two pytrees with a leading batch axis."""
+
+    def sel(x, y):
+        return jnp.where(pred.reshape(pred.shape + (1,) * (x.ndim - 1)), x, y)
+
+    return jax.tree_util.tree_map(sel, a, b)
+
+
+def step_batch(
+    states: FilterState,
+    frames: Frame,
+    scenes: Scene,
+    params: FilterParams,
+    config: FilterConfig,
+) -> tuple[FilterState, StepInfo]:
+    """``step`` for B sequences at once (leading batch axis on states, frames, scenes).
+
+    ``vmap(step)`` would turn the re-initialisation ``cond`` into a select and run the
+    expensive re-seeding on every frame of every sequence; here it runs (for all B,
+    kept only where needed) only on frames where at least one sequence needs it.
+    Same values as ``vmap(step)``.
+    """
+    u = jax.vmap(lambda st, fr, sc: _update(st, fr, sc, params, config))(states, frames, scenes)
+    if config.reinit_after > 0:
+        need = _needs_reseed(u, config)
+
+        def reseed_where_needed(u_):
+            new = jax.vmap(lambda v, fr, sc: _apply_reseed(v, fr, sc, params, config))(
+                u_, frames, scenes
+            )
+            return _where_batch(need, new, u_)
+
+        u = lax.cond(jnp.any(need), reseed_where_needed, lambda u_: u_, u)
+    return jax.vmap(lambda v: _finish(v, config))(u)
 
 
 def run(
@@ -519,3 +588,34 @@ def run(
         return lax.cond(m, lambda c, f: step(c, f, scene, params, config), skip, carry, frame)
 
     return lax.scan(body, state, (frames, mask))
+
+
+def run_batch(
+    states: FilterState,
+    frames: Frame,
+    scenes: Scene,
+    params: FilterParams,
+    config: FilterConfig,
+    masks: Array | None = None,
+) -> tuple[FilterState, StepInfo]:
+    """``run`` for B sequences: states, scenes with a leading batch axis B; frames and
+    ``masks`` (B, T, ...).  One ``lax.scan`` over time of ``step_batch``; masked frames
+    leave their sequence's state untouched and zero its info, as in ``run``.
+
+    Returns:
+      (final states (B, ...), infos (B, T, ...)), as ``vmap(run)``.
+    """
+    b, t = frames.action.shape[:2]
+    if masks is None:
+        masks = jnp.ones((b, t), bool)
+    frames_t = jax.tree_util.tree_map(lambda a: jnp.swapaxes(a, 0, 1), frames)
+
+    def body(carry, xs):
+        frame, m = xs
+        new, info = step_batch(carry, frame, scenes, params, config)
+        new = _where_batch(m, new, carry)
+        info = _where_batch(m, info, jax.tree_util.tree_map(jnp.zeros_like, info))
+        return new, info
+
+    final, infos = lax.scan(body, states, (frames_t, masks.T))
+    return final, jax.tree_util.tree_map(lambda a: jnp.swapaxes(a, 0, 1), infos)

@@ -17,36 +17,7 @@ import jax.numpy as jnp
 from jax import Array, lax
 
 from jaxneedle import prng
-from jaxneedle.geometry import so3
-
-# Cephes sinf / cosf: Cody-Waite split of pi / 2 and minimax polynomials on [-pi/4, pi/4].
-_TWO_OVER_PI = 0.6366197723675814
-_PIO2_HI, _PIO2_MID, _PIO2_LO = 1.5703125, 4.837512969970703125e-4, 7.549789954891882e-8
-_SIN_COEFFS = (-1.6666654611e-1, 8.3321608736e-3, -1.9515295891e-4)
-_COS_COEFFS = (4.166664568298827e-2, -1.388731625493765e-3, 2.443315711809948e-5)
-
-
-def _sincos(x: Array) -> tuple[Array, Array, Array]:
-    """(sin x, cos x, quadrant): Cody-Waite reduction plus Cephes float32 polynomials.
-
-    About 1 ulp in float32 for |x| < 8192; elementwise multiply-adds only, so XLA fuses
-    and vectorises it.  Returns the reduced-argument quadrant too (0: |x| <= pi / 4).
-    """
-    q = jnp.round(x * _TWO_OVER_PI)
-    r = ((x - q * _PIO2_HI) - q * _PIO2_MID) - q * _PIO2_LO
-    z = r * r
-    s1, s2, s3 = _SIN_COEFFS
-    c1, c2, c3 = _COS_COEFFS
-    sin_r = r + r * z * (s1 + z * (s2 + z * s3))
-    cos_r = 1.0 - 0.5 * z + z * z * (c1 + z * (c2 + z * c3))
-    quad = q.astype(jnp.int32) & 3
-    sin_x = jnp.where(
-        quad == 0, sin_r, jnp.where(quad == 1, cos_r, jnp.where(quad == 2, -sin_r, -cos_r))
-    )
-    cos_x = jnp.where(
-        quad == 0, cos_r, jnp.where(quad == 1, -sin_r, jnp.where(quad == 2, -cos_r, sin_r))
-    )
-    return sin_x, cos_x, q
+from jaxneedle.geometry import fastmath, so3
 
 
 def _quat_exp_components(wx: Array, wy: Array, wz: Array) -> tuple[Array, ...]:
@@ -60,9 +31,9 @@ def _quat_exp_components(wx: Array, wy: Array, wz: Array) -> tuple[Array, ...]:
     pos = sq > 0.0
     half = 0.5 * jnp.where(pos, jnp.sqrt(jnp.where(pos, sq, 1.0)), 0.0)
     if half.dtype == jnp.float32:
-        sin_h, cos_h, quadrant = _sincos(half)
+        sin_h, cos_h, quadrant = fastmath.sin_cos_reduced(half)
         z = half * half
-        s1, s2, s3 = _SIN_COEFFS
+        s1, s2, s3 = fastmath.SIN_COEFFS
         sinc_poly = 1.0 + z * (s1 + z * (s2 + z * s3))  # sin(h) / h for |h| <= pi / 4
         primary = quadrant == 0
         sinc = jnp.where(primary, sinc_poly, sin_h / jnp.where(primary, 1.0, half))

@@ -592,3 +592,44 @@ def test_frame_type_is_unchanged():
         "body_valid",
     )
     assert pf.FilterState._fields[-1] == "lost_frames"
+
+
+def test_run_batch_equals_vmap_of_run_through_a_reinitialisation():
+    """``filter.run_batch`` (re-seeding under one batch-level ``cond``) gives the values
+    of ``vmap(filter.run)`` (re-seeding computed and selected per sequence), for a batch
+    in which one sequence loses its track (a regrasp) and is re-initialised and one does
+    not, with a padded tail on the second."""
+    seqs = [
+        _sim(FAULTS["jump"], seed=3, num_frames=32).sequence,
+        _sim(seed=4, num_frames=32).sequence,
+    ]
+    opts = api.make_options(2, "robust", 64, reinit_after=3)
+    states, frames, scenes = [], [], []
+    for b, seq in enumerate(seqs):
+        scene = api.scene_from_sequence(seq)
+        fr = api.frames_from_sequence(seq)
+        prior = api.initial_prior(seq, scene, fr, opts)
+        states.append(pf.init(jax.random.key(b), prior, opts.config))
+        frames.append(fr)
+        scenes.append(scene)
+
+    def stack(xs):
+        return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *xs)
+
+    states, frames, scenes = stack(states), stack(frames), stack(scenes)
+    masks = jnp.ones((2, 32), bool).at[1, 28:].set(False)
+    cfg, params = opts.config, opts.params
+    got_state, got = jax.jit(lambda s, f, sc, m: pf.run_batch(s, f, sc, params, cfg, m))(
+        states, frames, scenes, masks
+    )
+    want_state, want = jax.jit(jax.vmap(lambda s, f, sc, m: pf.run(s, f, sc, params, cfg, m)))(
+        states, frames, scenes, masks
+    )
+    reinit = np.asarray(got.status) & pf.STATUS_REINITIALISED
+    assert reinit[0].any() and not reinit[1].any()
+    np.testing.assert_array_equal(np.asarray(got.status), np.asarray(want.status))
+    np.testing.assert_allclose(np.asarray(got.pose), np.asarray(want.pose), atol=1e-5)
+    np.testing.assert_allclose(
+        np.asarray(got_state.position), np.asarray(want_state.position), atol=1e-6
+    )
+    assert np.all(np.asarray(got.pose)[1, 28:] == 0.0)  # padding: zero info

@@ -12,7 +12,7 @@ from typing import NamedTuple
 import jax.numpy as jnp
 from jax import Array
 
-from jaxneedle.geometry import camera
+from jaxneedle.geometry import camera, fastmath
 
 
 class Ellipse(NamedTuple):
@@ -223,6 +223,17 @@ def sampson_distance_from_entries(
     return f / g_safe
 
 
+def _argmin_last_axis(x: Array) -> Array:
+    """``argmin(x, axis=-1)`` (first minimum) for a short last axis, as elementwise
+    selects: XLA's variadic argmin reduction is slow under ``vmap`` on the CPU."""
+    best_val, best_idx = x[..., 0], jnp.zeros(x.shape[:-1], jnp.int32)
+    for k in range(1, x.shape[-1]):
+        better = x[..., k] < best_val
+        best_val = jnp.where(better, x[..., k], best_val)
+        best_idx = jnp.where(better, k, best_idx)
+    return best_idx
+
+
 def arc_distance_px(
     rotation_cam_needle: Array,
     center_cam_m: Array,
@@ -260,7 +271,8 @@ def arc_distance_px(
     r2 = radius_m * rotation_cam_needle[:, 1]
 
     def cam_point(phi):
-        return jnp.cos(phi)[..., None] * r1 + jnp.sin(phi)[..., None] * r2 + center_cam_m
+        sin_phi, cos_phi = fastmath.sin_cos(phi)
+        return cos_phi[..., None] * r1 + sin_phi[..., None] * r2 + center_cam_m
 
     def proj(phi):
         return camera.project(cam_point(phi), intrinsics)[0]
@@ -272,15 +284,16 @@ def arc_distance_px(
     # (Elementwise selects only: sorts and gathers are slow under vmap on the CPU.)
     num_pts = pts.shape[0]
     step_scale = arc_rad / (num_coarse - 1)
-    first = jnp.argmin(d2, axis=1)
+    first = _argmin_last_axis(d2)
     d2_rest = jnp.where(jnp.arange(num_coarse) == first[:, None], jnp.inf, d2)
-    second = jnp.argmin(d2_rest, axis=1)
+    second = _argmin_last_axis(d2_rest)
     phi = jnp.concatenate([first, second]).astype(d2.dtype) * step_scale  # (2K,)
     dist2 = jnp.concatenate([jnp.min(d2, axis=1), jnp.min(d2_rest, axis=1)])
     pts = jnp.concatenate([pts, pts])
     for _ in range(gauss_newton_steps):
-        p_cam = cam_point(phi)  # (2K, 3)
-        dp_cam = -jnp.sin(phi)[:, None] * r1 + jnp.cos(phi)[:, None] * r2
+        sin_phi, cos_phi = fastmath.sin_cos(phi)
+        p_cam = cos_phi[:, None] * r1 + sin_phi[:, None] * r2 + center_cam_m  # (2K, 3)
+        dp_cam = -sin_phi[:, None] * r1 + cos_phi[:, None] * r2
         ddp_cam = center_cam_m - p_cam  # second derivative of the circle point
         z = jnp.where(p_cam[:, 2] > camera.MIN_DEPTH_M, p_cam[:, 2], 1.0)
         uv, _ = camera.project(p_cam, intrinsics)
