@@ -9,7 +9,6 @@ stderr, ``jaxneedle: error: <message>``, and exit status 2; nothing is written t
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import sys
 from collections.abc import Callable, Sequence
@@ -246,8 +245,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 def _cmd_reproduce(args: argparse.Namespace) -> int:
     reproduce = _import("jaxneedle.experiments", "reproduce", "reproduce")
     out = Path(args.out)
-    base = _import("jaxneedle.experiments", "QUICK" if args.quick else "FULL", "reproduce")
-    changes = {
+    overrides = {
         name: value
         for name, value in (
             ("num_particles", args.particles),
@@ -256,8 +254,8 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
         )
         if value is not None
     }
-    config = dataclasses.replace(base, **changes)  # ValueError (exit 2) names the field
-    summary = reproduce(out, config=config, progress=not args.quiet)
+    kwargs = {"overrides": overrides} if overrides else {}
+    summary = reproduce(out, quick=args.quick, progress=not args.quiet, **kwargs)
     _summary_output(args, "reproduce", out, summary)
     return EXIT_OK
 

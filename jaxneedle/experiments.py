@@ -561,6 +561,7 @@ def reproduce(
     progress: bool = True,
     config: ExperimentConfig | None = None,
     cache_dir: str | os.PathLike | bool | None = None,
+    overrides: dict | None = None,
 ) -> dict:
     """Run Table I (+ bound ratios, NEES) and the Table II analogue; write the results.
 
@@ -573,6 +574,9 @@ def reproduce(
       quick: the tiny CI configuration (``QUICK``) instead of ``FULL``.
       progress: show a tqdm progress bar (one tick per tracked batch).
       config: an explicit ``ExperimentConfig`` (overrides ``quick``).
+      overrides: fields to replace in the chosen configuration, e.g.
+        ``{"num_particles": 5000}`` (``jaxneedle reproduce --particles 5000``); a bad
+        value raises ``ValueError`` naming the field.
       cache_dir: JAX persistent compilation cache folder; None: ``~/.cache/jaxneedle/xla``
         unless JAX already has one configured; False: leave JAX's setting alone.
 
@@ -582,6 +586,11 @@ def reproduce(
     from tqdm.auto import tqdm
 
     cfg = config if config is not None else (QUICK if quick else FULL)
+    if overrides:
+        unknown = sorted(set(overrides) - {f.name for f in dataclasses.fields(cfg)})
+        if unknown:
+            raise ValueError(f"overrides: unknown ExperimentConfig field {unknown[0]!r}")
+        cfg = dataclasses.replace(cfg, **overrides)
     _enable_compilation_cache(cache_dir)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

@@ -81,7 +81,8 @@ def window_residuals(
         return (b, rot), frame_residuals(b, rot, frame, scene, sigma_px, body)
 
     _, rs = lax.scan(next_frame, (position, rotation), rest)
-    return jnp.concatenate([r0, rs.ravel()])
+    # In the pose's dtype (a float64 scene must not promote a float32 refinement).
+    return jnp.concatenate([r0, rs.ravel()]).astype(position.dtype)
 
 
 def refine_pose(

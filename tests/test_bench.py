@@ -15,7 +15,7 @@ import pytest
 import jaxneedle as jn
 from jaxneedle import api, bench, estimate, metrics, motion, prng, resampling
 from jaxneedle import filter as pf
-from jaxneedle.geometry import so3
+from jaxneedle.geometry import fastmath, so3
 
 baseline = bench.load_numpy_baseline()
 needs_baseline = pytest.mark.skipif(baseline is None, reason="benchmarks/ not in this checkout")
@@ -172,7 +172,7 @@ def test_resampling_equals_searchsorted(name, kind):
 def test_fast_rotations_match_so3_and_libm():
     rng = np.random.default_rng(0)
     x = jnp.linspace(-200.0, 200.0, 200001, dtype=jnp.float32)
-    s, c, _ = motion._sincos(x)
+    s, c, _ = fastmath.sin_cos_reduced(x)
     xd = np.asarray(x, np.float64)
     assert np.max(np.abs(np.asarray(s) - np.sin(xd))) < 2e-7
     assert np.max(np.abs(np.asarray(c) - np.cos(xd))) < 2e-7

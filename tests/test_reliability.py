@@ -591,7 +591,7 @@ def test_frame_type_is_unchanged():
         "body_px",
         "body_valid",
     )
-    assert pf.FilterState._fields[-1] == "lost_frames"
+    assert pf.FilterState._fields[:5] == ("position", "quat", "log_weight", "key", "lost_frames")
 
 
 def test_run_batch_equals_vmap_of_run_through_a_reinitialisation():
