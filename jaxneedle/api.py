@@ -627,7 +627,10 @@ class Tracker:
         if action is None:
             act = np.zeros(6)
         else:
-            act = np.array(action, dtype=float)
+            try:
+                act = np.array(action, dtype=float)
+            except (TypeError, ValueError) as exc:
+                raise ValueError(f"action: expected 6 numbers, got {action!r} ({exc})") from None
             if act.shape != (6,) or not np.all(np.isfinite(act)):
                 raise ValueError(
                     f"action: expected 6 finite values [dx, dy, dz (m), axis-angle (rad)], "

@@ -128,7 +128,7 @@ class ExperimentConfig:
     models: tuple[str, ...] = PAPER_MODELS + ("2pt+em-arc", "robust")
     sigmas_px: tuple[float, ...] = (0.5, 1.0, 1.5)
     motions: tuple[str, ...] = ("static", "moving")
-    num_particles: int = 2000
+    num_particles: int = 5000
     num_trials: int = 10
     num_frames: int = 40
     burn_in: int = 10
@@ -151,16 +151,14 @@ class ExperimentConfig:
             )
 
 
-#: The default run.  Below the issue's 5000 particles and 60 frames: on two shared CPU
-#: cores compilation (one executable per model) and N = 5000 do not fit a 25 minute
-#: budget; see the README for the figures.  The filter is given the simulator's true
-#: kinematic noise as its motion noise (the setting the bound assumes).
+#: The default run: the paper's 5000 particles, 40 frames per trial (about 15 minutes on
+#: two CPU cores; see the README).  The filter is given the simulator's true kinematic
+#: noise as its motion noise (the setting the bound assumes).
 FULL = ExperimentConfig()
-#: CI: two models, one sigma, one motion, a few regrasps.  Same batch, particle and
-#: chunk shapes as ``FULL``, so both share compiled executables (and the persistent
-#: compilation cache).
+#: CI: two models, one sigma, one motion, a few regrasps, 2000 particles.
 QUICK = dataclasses.replace(
     FULL,
+    num_particles=2000,
     models=("1pt+em", "2pt+em"),
     sigmas_px=(1.0,),
     motions=("moving",),

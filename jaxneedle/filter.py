@@ -562,6 +562,15 @@ def step_batch(
     return jax.vmap(lambda v: _finish(v, config))(u)
 
 
+def _complete(state: FilterState) -> FilterState:
+    """A state built by hand without ``jitter_cov`` gets zeros (nothing owed), so that a
+    scan's carry keeps one structure."""
+    if state.jitter_cov is not None:
+        return state
+    lead = state.position.shape[:-2]  # () or (B,)
+    return state._replace(jitter_cov=jnp.zeros(lead + (6, 6), state.position.dtype))
+
+
 def run(
     state: FilterState,
     frames: Frame,
@@ -578,6 +587,7 @@ def run(
     """
     if mask is None:
         mask = jnp.ones(frames.action.shape[0], bool)
+    state = _complete(state)
 
     def body(carry, xs):
         frame, m = xs
@@ -609,6 +619,7 @@ def run_batch(
     if masks is None:
         masks = jnp.ones((b, t), bool)
     frames_t = jax.tree_util.tree_map(lambda a: jnp.swapaxes(a, 0, 1), frames)
+    states = _complete(states)
 
     def body(carry, xs):
         frame, m = xs

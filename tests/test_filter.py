@@ -319,3 +319,18 @@ def test_empty_info_matches_step_structure():
     leaves = zip(jax.tree_util.tree_leaves(shape), jax.tree_util.tree_leaves(empty), strict=True)
     for a, b in leaves:
         assert a.shape == b.shape and a.dtype == b.dtype
+
+
+def test_a_state_built_without_jitter_cov_runs():
+    """``FilterState`` built by hand (five fields, as before ``jitter_cov`` existed) still
+    runs through ``run`` and ``step``: nothing is owed."""
+    sim = simulate(scene="paper", motion="moving", num_frames=5, seed=1, include_init_pose=True)
+    seq = sim.sequence
+    opts = api.make_options(seq.num_cameras, "2pt+em", 32)
+    scene, frames = api.scene_from_sequence(seq), api.frames_from_sequence(seq)
+    full = pf.init(jax.random.key(0), api.initial_prior(seq, scene, frames, opts), opts.config)
+    bare = pf.FilterState(full.position, full.quat, full.log_weight, full.key, full.lost_frames)
+    final, infos = pf.run(bare, frames, scene, opts.params, opts.config)
+    want_final, want = pf.run(full, frames, scene, opts.params, opts.config)
+    np.testing.assert_array_equal(np.asarray(infos.pose), np.asarray(want.pose))
+    assert final.jitter_cov.shape == (6, 6)
