@@ -3,12 +3,13 @@
 Either a Gaussian around a given ``init_pose``, or — like the paper's automatic start —
 from the detections of the first frame, sharpened by a short window of frames: every
 camera's fitted ellipse gives two circle poses (``geometry.circle_pose``); each
-candidate is refined by Levenberg-Marquardt on that
-frame's reprojection residuals (tail, tip, Sampson distances of the body points, in all
-cameras), and the prior is a mixture of Laplace approximations (Gaussian with the
-inverse Gauss-Newton Hessian, inflated) around the refined candidates.  Both circle
-candidates are seeded; the one consistent across cameras gets the larger weight, the
-other keeps at least ``min_weight`` so motion and later frames can still decide.
+candidate is refined by Levenberg-Marquardt on the window's reprojection residuals
+(tail, tip, and the body points' distances to the projected arc, in all cameras; the
+actions chain the window's poses), and the prior is a mixture of Laplace approximations
+(Gaussian with the inverse Gauss-Newton Hessian of the first frame, inflated) around
+the refined candidates, weighted by their window costs.  Every candidate is seeded; the
+ones the window explains worse keep at least ``min_weight`` of the best one's weight so
+that later frames can still decide.
 """
 
 from __future__ import annotations

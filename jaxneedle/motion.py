@@ -128,7 +128,7 @@ def psd_cholesky(a: Array) -> Array:
         d = a[j, j] - sum((rows[j][k] * rows[j][k] for k in range(j)), zero)
         pos = d > 0.0
         rows[j][j] = jnp.where(pos, jnp.sqrt(jnp.where(pos, d, 1.0)), jnp.where(d == d, 0.0, d))
-        inv = jnp.where(pos, 1.0 / rows[j][j], 0.0)
+        inv = jnp.where(pos, 1.0 / jnp.where(pos, rows[j][j], 1.0), 0.0)  # grad-safe
         for i in range(j + 1, n):
             s = a[i, j] - sum((rows[i][k] * rows[j][k] for k in range(j)), zero)
             rows[i][j] = s * inv
