@@ -71,6 +71,12 @@ def test_psd_cholesky_matches_numpy_and_handles_zero_axes():
     a = jnp.diag(jnp.asarray([1e-8, 0.0, 1e-8, 1e-6, 1e-6, 0.0]))
     np.testing.assert_allclose(np.asarray(motion.psd_cholesky(a)), np.sqrt(np.asarray(a)))
     assert np.isnan(np.asarray(motion.psd_cholesky(jnp.full((6, 6), jnp.nan)))).any()
+    # The motion noise is differentiated w.r.t. motion_std (noise learning): finite
+    # gradients with a zero-std axis too.
+    std = jnp.asarray([1e-3, 0.0, 1e-3, 1e-2, 1e-2, 1e-2])
+    jit = 1e-8 * jnp.eye(6).at[1, 1].set(0.0)
+    grad = jax.grad(lambda s: jnp.sum(motion.psd_cholesky(jnp.diag(s * s) + jit)))(std)
+    assert np.all(np.isfinite(np.asarray(grad)))
 
 
 def test_ess_from_log_weights():
