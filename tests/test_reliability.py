@@ -462,9 +462,13 @@ def test_different_seeds_differ(fault_runs):
 
 _KILL_SCRIPT = textwrap.dedent(
     """
-    import sys, time
+    import signal, sys, time
     import numpy as np
     from jaxneedle import contract
+
+    # A process started in the background by a non-interactive shell inherits SIGINT
+    # ignored; a user's Ctrl-C reaches a foreground process with the default handler.
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
     real = np.savez
 
