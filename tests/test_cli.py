@@ -472,3 +472,20 @@ def test_readme_quickstart_has_two_commands_that_ci_runs():
     assert 'pip install ".[test]"' in ci
     assert "jaxneedle demo" in ci
     assert test in ci
+
+
+def test_reproduce_size_options_reach_the_configuration(tmp_path, capsys, monkeypatch):
+    calls = []
+
+    def fake(out_dir, **kwargs):
+        calls.append(kwargs)
+        return {"summary_line": "reproduce: ok"}
+
+    monkeypatch.setitem(sys.modules, "jaxneedle.experiments", types.SimpleNamespace(reproduce=fake))
+    argv = ["reproduce", "--out", tmp_path / "o", "--particles", "300", "--trials", "3"]
+    code, out, _ = run(argv, capsys)
+    assert code == 0 and out == "reproduce: ok\n"
+    assert calls[-1]["overrides"] == {"num_particles": 300, "num_trials": 3}
+    with pytest.raises(SystemExit) as info:  # a usage error, as argparse reports them
+        cli.main(["reproduce", "--out", str(tmp_path / "o"), "--particles", "0"])
+    assert info.value.code == 2 and "--particles" in capsys.readouterr().err
