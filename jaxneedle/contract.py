@@ -242,6 +242,38 @@ def _invalidate_nonfinite(px: np.ndarray, mask: np.ndarray) -> None:
         px[bad] = 0.0
 
 
+#: Per-frame shape of each detection key (``validate_sequence`` prefixes the T axis).
+_DETECTION_PATTERNS: dict[str, tuple[str | int, ...]] = {
+    "tail": ("C", 2),
+    "tail_valid": ("C",),
+    "tip": ("C", 2),
+    "tip_valid": ("C",),
+    "body": ("C", "M", 2),
+    "body_valid": ("C", "M"),
+}
+#: The keys of one frame's detections (``frame_detections``, ``Tracker.update``).
+DETECTION_KEYS = tuple(_DETECTION_PATTERNS)
+
+
+def _detection_fields(
+    values: Mapping[str, Any],
+    lead: tuple[str, ...],
+    dims: dict[str, int],
+    after_tail: Any = None,
+) -> dict[str, np.ndarray]:
+    """The six detection keys checked in order (shape, dtype; ``after_tail`` runs once the
+    tail has bound the leading dimensions), non-finite pixels made invalid."""
+    out: dict[str, np.ndarray] = {}
+    for key, pattern in _DETECTION_PATTERNS.items():
+        check = _mask if key.endswith("_valid") else _pixels
+        out[key] = check(key, values[key], lead + pattern, dims)
+        if key == "tail" and after_tail is not None:
+            after_tail()
+    for px in ("tail", "tip", "body"):
+        _invalidate_nonfinite(out[px], out[f"{px}_valid"])
+    return out
+
+
 def _check_intrinsics(K: np.ndarray) -> None:
     for c in range(K.shape[0]):
         if not np.allclose(K[c, 2], [0.0, 0.0, 1.0], rtol=0.0, atol=_ROW_TOL):
@@ -341,17 +373,13 @@ def validate_sequence(seq: Sequence) -> Sequence:
     if not 0.0 < needle_arc < 2.0 * np.pi:
         raise ContractError(f"needle_arc: expected a value in (0, 2 pi) radians, got {needle_arc}")
 
-    tail = _pixels("tail", seq.tail, ("T", "C", 2), dims)
-    if dims["T"] < 1:
-        raise ContractError("tail: expected at least one frame (T >= 1), got T=0")
-    tail_valid = _mask("tail_valid", seq.tail_valid, ("T", "C"), dims)
-    tip = _pixels("tip", seq.tip, ("T", "C", 2), dims)
-    tip_valid = _mask("tip_valid", seq.tip_valid, ("T", "C"), dims)
-    body = _pixels("body", seq.body, ("T", "C", "M", 2), dims)
-    body_valid = _mask("body_valid", seq.body_valid, ("T", "C", "M"), dims)
-    _invalidate_nonfinite(tail, tail_valid)
-    _invalidate_nonfinite(tip, tip_valid)
-    _invalidate_nonfinite(body, body_valid)
+    def at_least_one_frame() -> None:
+        if dims["T"] < 1:
+            raise ContractError("tail: expected at least one frame (T >= 1), got T=0")
+
+    det = _detection_fields(
+        {key: getattr(seq, key) for key in DETECTION_KEYS}, ("T",), dims, at_least_one_frame
+    )
 
     optional: dict[str, np.ndarray | None] = {}
     for name, pattern in (("actions", ("T", 6)), ("init_pose", (6,)), ("gt_pose", ("T", 6))):
@@ -385,21 +413,12 @@ def validate_sequence(seq: Sequence) -> Sequence:
         image_size=image_size,
         needle_radius=needle_radius,
         needle_arc=needle_arc,
-        tail=tail,
-        tail_valid=tail_valid,
-        tip=tip,
-        tip_valid=tip_valid,
-        body=body,
-        body_valid=body_valid,
+        **det,
         actions=optional["actions"],
         init_pose=optional["init_pose"],
         gt_pose=optional["gt_pose"],
         detection_image=detection_image,
     )
-
-
-#: The keys of one frame's detections (``frame_detections``, ``Tracker.update``).
-DETECTION_KEYS = ("tail", "tail_valid", "tip", "tip_valid", "body", "body_valid")
 
 
 def frame_detections(seq: Sequence, t: int) -> dict[str, np.ndarray]:
@@ -435,26 +454,14 @@ def validate_detections(
         raise ContractError(
             f"detections: unknown key {unknown[0]!r} (expected {', '.join(DETECTION_KEYS)})"
         )
-    c, m = int(num_cameras), int(num_body)
-    dims = {"C": c, "M": m}
-    get = detections.get
-    tail = _pixels("tail", get("tail", np.zeros((c, 2))), ("C", 2), dims)
-    tail_valid = _mask("tail_valid", get("tail_valid", np.zeros(c, bool)), ("C",), dims)
-    tip = _pixels("tip", get("tip", np.zeros((c, 2))), ("C", 2), dims)
-    tip_valid = _mask("tip_valid", get("tip_valid", np.zeros(c, bool)), ("C",), dims)
-    body = _pixels("body", get("body", np.zeros((c, m, 2))), ("C", "M", 2), dims)
-    body_valid = _mask("body_valid", get("body_valid", np.zeros((c, m), bool)), ("C", "M"), dims)
-    _invalidate_nonfinite(tail, tail_valid)
-    _invalidate_nonfinite(tip, tip_valid)
-    _invalidate_nonfinite(body, body_valid)
-    return {
-        "tail": tail,
-        "tail_valid": tail_valid,
-        "tip": tip,
-        "tip_valid": tip_valid,
-        "body": body,
-        "body_valid": body_valid,
+    dims = {"C": int(num_cameras), "M": int(num_body)}
+    missing = {  # not detected: zeros, all invalid
+        key: np.zeros(
+            tuple(dims.get(d, d) for d in pattern), bool if key.endswith("_valid") else float
+        )
+        for key, pattern in _DETECTION_PATTERNS.items()
     }
+    return _detection_fields({**missing, **detections}, (), dims)
 
 
 def sequence_from_arrays(arrays: Mapping[str, Any]) -> Sequence:
