@@ -600,7 +600,6 @@ class Tracker:
         self._scene = scene_from_sequence(self._template)
         self._no_image = np.zeros((self._template.num_cameras, 1, 1), np.dtype(DTYPE))
         self._state: pf.FilterState | None = None
-        self._pending_action = np.zeros(6)
         self.frames_seen = 0
 
     @property
@@ -609,7 +608,6 @@ class Tracker:
 
     def reset(self) -> None:
         self._state = None
-        self._pending_action = np.zeros(6)
         self.frames_seen = 0
 
     def _frame(self, detections, action) -> tuple[dict, np.ndarray, Frame]:
@@ -663,8 +661,9 @@ class Tracker:
         """Fuse one frame of detections (per-camera arrays, no T axis) and an action (6,).
 
         Before the first usable frame (no init_pose: a camera must see the tail and >= 5
-        points) the action is accumulated and the returned estimate has status
-        ``STATUS_NO_DETECTIONS`` and an infinite covariance... (pose zeros).
+        points) nothing is tracked: the prior comes from that frame's detections, so
+        earlier actions do not matter, and the returned estimate has status
+        ``STATUS_NO_DETECTIONS``, zeros as pose and an infinite covariance.
         """
         det, act, frame = self._frame(detections, action)
         if self._state is None:
@@ -672,7 +671,6 @@ class Tracker:
             try:
                 prior = initial_prior(one, self._scene, frames_from_sequence(one), self._opts)
             except ValueError:
-                self._pending_action = self._pending_action + act
                 self.frames_seen += 1
                 return Estimate(
                     np.zeros(6),

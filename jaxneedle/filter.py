@@ -391,17 +391,15 @@ def _update(
     state: FilterState, frame: Frame, scene: Scene, params: FilterParams, config: FilterConfig
 ) -> _Updated:
     """sampleMotion, probObsModel, normalizeWeights and the track-loss test."""
+    state = _complete(state)
     key, k_motion, k_resample = jax.random.split(state.key, 3)
-    jitter_cov = state.jitter_cov
-    if jitter_cov is None:
-        jitter_cov = jnp.zeros((6, 6), state.position.dtype)
     positions, quats = motion.sample_motion(
         k_motion,
         state.position,
         state.quat,
         frame.action,
         params.motion_std,
-        jitter_cov if config.jitter_scale > 0.0 else None,
+        state.jitter_cov if config.jitter_scale > 0.0 else None,
     )
     ll, num_obs = particle_log_likelihoods(positions, quats, frame, scene, params.obs, config.model)
     ll = resampling.sanitize(ll)
