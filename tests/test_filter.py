@@ -275,14 +275,18 @@ def test_nan_empty_and_outlier_frames_stay_finite():
         assert np.all(r.status[10:14] & pf.STATUS_NO_DETECTIONS)
 
 
+def _filter_setup(seq, num_particles: int):
+    """(options, scene, frames, initial state) of ``2pt+em`` for a sequence with
+    ``init_pose``: what the step-level tests below start from."""
+    opts = api.make_options(seq.num_cameras, "2pt+em", num_particles, 0)
+    scene, frames = api.scene_from_sequence(seq), api.frames_from_sequence(seq)
+    prior = api.initial_prior(seq, scene, frames, opts)
+    return opts, scene, frames, pf.init(jax.random.key(0), prior, opts.config)
+
+
 def test_weight_collapse_rejected_without_nan():
     sim = simulate(scene="paper", motion="static", num_frames=2, seed=5, include_init_pose=True)
-    seq = sim.sequence
-    opts = api.make_options(2, "2pt+em", 128, 0)
-    scene = api.scene_from_sequence(seq)
-    frames = api.frames_from_sequence(seq)
-    prior = api.initial_prior(seq, scene, frames, opts)
-    state = pf.init(jax.random.key(0), prior, opts.config)
+    opts, scene, frames, state = _filter_setup(sim.sequence, 128)
     frame = api.frame_at(frames, 0)
     # A NaN detection marked valid (a frame that bypassed validation): every particle's
     # log-likelihood is NaN, i.e. the update carries no usable weight.
@@ -310,11 +314,7 @@ def test_bad_options_rejected_before_tracing():
 
 def test_empty_info_matches_step_structure():
     sim = simulate(scene="paper", motion="static", num_frames=2, seed=5, include_init_pose=True)
-    seq = sim.sequence
-    opts = api.make_options(2, "2pt+em", 16, 0)
-    scene = api.scene_from_sequence(seq)
-    frames = api.frames_from_sequence(seq)
-    state = pf.init(jax.random.key(0), api.initial_prior(seq, scene, frames, opts), opts.config)
+    opts, scene, frames, state = _filter_setup(sim.sequence, 16)
     shape = jax.eval_shape(
         lambda s, f: pf.step(s, f, scene, opts.params, opts.config)[1],
         state,
@@ -331,10 +331,7 @@ def test_a_state_built_without_jitter_cov_runs():
     """``FilterState`` built by hand (five fields, as before ``jitter_cov`` existed) still
     runs through ``run`` and ``step``: nothing is owed."""
     sim = simulate(scene="paper", motion="moving", num_frames=5, seed=1, include_init_pose=True)
-    seq = sim.sequence
-    opts = api.make_options(seq.num_cameras, "2pt+em", 32)
-    scene, frames = api.scene_from_sequence(seq), api.frames_from_sequence(seq)
-    full = pf.init(jax.random.key(0), api.initial_prior(seq, scene, frames, opts), opts.config)
+    opts, scene, frames, full = _filter_setup(sim.sequence, 32)
     bare = pf.FilterState(full.position, full.quat, full.log_weight, full.key, full.lost_frames)
     final, infos = pf.run(bare, frames, scene, opts.params, opts.config)
     want_final, want = pf.run(full, frames, scene, opts.params, opts.config)
