@@ -188,6 +188,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         "sigma_px": args.sigma,
         "seed": args.seed,
         "render": args.render,
+        "detection_image": args.detection_image,
     }
     optional = {
         "radius_m": args.radius_m,
@@ -426,6 +427,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--drop", type=_probability, default=None, help="probability of a missed keypoint"
     )
     p.add_argument("--render", action="store_true", help="also render detection_image (for 'nccs')")
+    p.add_argument(
+        "--detection-image",
+        choices=("segmentation", "keypoints"),
+        default="segmentation",
+        help="with --render: a segmentation mask of the arc, or a keypoint score map of "
+        "the detections (Table I's setting)",
+    )
 
     p = add(
         "from-dlc",

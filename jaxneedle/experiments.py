@@ -20,6 +20,13 @@ walk and its pixel noise, no prior (the filter initialises from the detections).
 Calibration: NEES ``e^T P^-1 e`` of the reported ``pose_cov`` P with the error ``e =
 [b_true - b_est, log(R_true R_est^T)]`` (6 dof; a calibrated filter has mean 6).
 
+NCCS detection images: the paper's Table I gives every model the same five detected
+points.  The ``nccs`` row therefore compares each particle's rendered needle with a
+keypoint network's score map of those five points (``render.render_keypoint_image``);
+the extra ``nccs-seg`` row gives it a segmentation network's mask of the whole arc
+instead (``render.render_detection_image``), which no point model sees.  Both are
+rendered from the same seeded sequences.
+
 Table II analogue: ``jaxneedle.regrasp`` at the last frame of a moving sequence,
 tracked with ``2pt+em``; success rate over the trials per sigma.  At sigma = 0 the
 detections are noise-free and the filter's likelihood uses ``ZERO_NOISE_FILTER_SIGMA_PX``.
@@ -39,7 +46,7 @@ import numpy as np
 
 from jaxneedle import crlb
 from jaxneedle.metrics import axis_angle_to_matrix, pose_errors
-from jaxneedle.observations.presets import PAPER_MODELS
+from jaxneedle.observations.presets import PAPER_MODELS, PRESETS, get_model
 from jaxneedle.regrasp import LARGE_NEEDLE_DRIVER, simulate_grasp
 from jaxneedle.simulator import simulate
 
@@ -97,6 +104,20 @@ PAPER_TABLE1: dict[str, dict[str, dict[float, tuple[float, float, float, float]]
 PAPER_TABLE2: dict[float, float] = {0.0: 100.0, 0.4: 100.0, 0.8: 93.33, 1.2: 96.67,
                                     1.6: 86.67, 2.0: 80.0}  # fmt: skip
 
+#: Table I rows that are not presets: row name -> (preset, simulator detection image).
+#: ``nccs`` itself compares against a keypoint score map of the frame's five detections
+#: (Table I's setting: every model sees the same five points); ``nccs-seg`` gets a
+#: segmentation network's mask of the whole arc, information no point model has.
+EXTRA_ROWS: dict[str, tuple[str, str]] = {"nccs-seg": ("nccs", "segmentation")}
+
+
+def row_model(row: str) -> tuple[str, str | None]:
+    """(preset, detection image kind or None when the row renders nothing) of a row."""
+    if row in EXTRA_ROWS:
+        return EXTRA_ROWS[row]
+    return row, ("keypoints" if get_model(row).needs_images else None)
+
+
 #: Models whose errors the ordering target compares against.
 _BEST = ("2pt+em", "2pt+em-arc")
 _WORST = ("pose", "nccs")
@@ -107,7 +128,7 @@ class ExperimentConfig:
     """What ``reproduce`` runs.
 
     Attributes:
-      models: Table I rows (preset names).
+      models: Table I rows (preset names, or a name of :data:`EXTRA_ROWS`).
       sigmas_px: Table I pixel noise levels.
       motions: simulator motions.
       num_particles: N.
@@ -125,7 +146,7 @@ class ExperimentConfig:
         trials: every model sees the same needles) and filter seed ``seed + k``.
     """
 
-    models: tuple[str, ...] = PAPER_MODELS + ("2pt+em-arc", "robust")
+    models: tuple[str, ...] = PAPER_MODELS + ("2pt+em-arc", "robust", "nccs-seg")
     sigmas_px: tuple[float, ...] = (0.5, 1.0, 1.5)
     motions: tuple[str, ...] = ("static", "moving")
     num_particles: int = 5000
@@ -143,6 +164,11 @@ class ExperimentConfig:
     def __post_init__(self):
         if not self.models or not self.sigmas_px or not self.motions:
             raise ValueError("models/sigmas_px/motions: expected non-empty tuples")
+        for row in self.models:
+            if row not in EXTRA_ROWS and row not in PRESETS:
+                raise ValueError(
+                    f"models: expected preset names or {sorted(EXTRA_ROWS)}, got {row!r}"
+                )
         if self.num_trials < 2:
             raise ValueError(f"num_trials: expected >= 2 (for a std), got {self.num_trials}")
         if not 0 <= self.burn_in < self.num_frames:
@@ -211,7 +237,7 @@ def _filter_sigma(sigma: float) -> float:
     return sigma if sigma > 0 else ZERO_NOISE_FILTER_SIGMA_PX
 
 
-def _simulations(cfg: ExperimentConfig, motion: str, sigma: float, render: bool, n: int):
+def _simulations(cfg: ExperimentConfig, motion: str, sigma: float, image: str | None, n: int):
     return [
         simulate(
             cfg.scene,
@@ -220,7 +246,8 @@ def _simulations(cfg: ExperimentConfig, motion: str, sigma: float, render: bool,
             sigma_px=sigma,
             seed=cfg.seed + k,
             action_noise=cfg.action_noise,
-            render=render,
+            render=image is not None,
+            detection_image=image or "segmentation",
         )
         for k in range(n)
     ]
@@ -600,22 +627,22 @@ def reproduce(
     sim_cache: dict = {}
     bound_cache: dict = {}
     for model in cfg.models:  # model-major: one compiled executable per model
-        render = model == "nccs"
+        preset, image = row_model(model)
         for motion in cfg.motions:
             for sigma in cfg.sigmas_px:
                 bar.set_postfix_str(f"{model} {motion} σ={sigma:g}")
-                key = (motion, sigma, render)
+                key = (motion, sigma, image)
                 if key not in sim_cache:
-                    sim_cache[key] = _simulations(cfg, motion, sigma, render, cfg.num_trials)
+                    sim_cache[key] = _simulations(cfg, motion, sigma, image, cfg.num_trials)
                 sims = sim_cache[key]
                 if (motion, sigma) not in bound_cache:
                     bound_cache[(motion, sigma)] = _bounds(cfg, sims, sigma)
-                results = _track(cfg, model, sims, sigma)
+                results = _track(cfg, preset, sims, sigma)
                 cells[motion][model][str(sigma)] = _cell(
                     cfg, results, sims, bound_cache[(motion, sigma)]
                 )
                 bar.update(1)
-        sim_cache = {k: v for k, v in sim_cache.items() if not k[2]}  # drop rendered sims
+        sim_cache = {k: v for k, v in sim_cache.items() if k[2] is None}  # drop rendered sims
     bar.set_postfix_str("regrasp")
     regrasp = _regrasp(cfg, bar)
     bar.close()

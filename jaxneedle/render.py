@@ -6,7 +6,9 @@ the arc tangent (so a detector can tell the tail from the tip), the needle arc i
 metallic grey with a highlight, then a slight blur and sensor noise.
 :func:`render_detection_image` draws what a needle-segmentation network would output:
 the arc mask without the thread, with a few gaps, ragged boundaries and false-positive
-blobs.  Everything is deterministic given the ``np.random.Generator``.
+blobs.  :func:`render_keypoint_image` draws what a keypoint network outputs instead: a
+score map with one Gaussian blob at each detected point (no labels).  Everything is
+deterministic given the ``np.random.Generator``.
 
 Images are RGB, ``(H, W, 3)`` uint8; pixel coordinates follow OpenCV's convention.
 
@@ -47,6 +49,8 @@ __all__ = [
     "render_background",
     "render_frame",
     "render_detection_image",
+    "render_keypoint_image",
+    "render_keypoint_images",
     "render_poses",
     "render_sequence",
 ]
@@ -470,6 +474,67 @@ def render_detection_image(
             )
     score = np.maximum(score, blobs.astype(np.float32) / 255.0)
     return np.clip(np.rint(255.0 * score), 0, 255).astype(np.uint8)
+
+
+def render_keypoint_image(
+    points_px: np.ndarray, valid: np.ndarray, image_size, *, blob_std_px: float | None = None
+) -> np.ndarray:
+    """A keypoint network's score map: a unit-peak Gaussian blob at each valid point.
+
+    This is the detection image of the paper's Table I setting, where a detector reports
+    five points and nothing else: an image-based model (``nccs``) then sees exactly the
+    information the point models see, minus which point is the tail.
+
+    Args:
+      points_px: (K, 2) detected pixels (x right, y down).
+      valid: (K,) bool; invalid points draw nothing.
+      image_size: (width, height) px.
+      blob_std_px: blob std; default ``default_needle_width_px(image_size)``.
+
+    Returns:
+      (H, W) uint8 score image, the maximum over the blobs, 0 .. 255.
+    """
+    width, height = _check_size(image_size)
+    points_px = np.asarray(points_px, np.float64).reshape(-1, 2)
+    valid = np.asarray(valid, bool).reshape(-1)
+    if valid.shape[0] != points_px.shape[0]:
+        raise ValueError(f"valid: expected {points_px.shape[0]} flags, got {valid.shape[0]}")
+    std = default_needle_width_px(image_size) if blob_std_px is None else float(blob_std_px)
+    if not (math.isfinite(std) and std > 0.0):
+        raise ValueError(f"blob_std_px: expected a finite value > 0, got {blob_std_px!r}")
+    score = np.zeros((height, width), np.float64)
+    reach = int(math.ceil(4.0 * std))
+    for (x, y), ok in zip(points_px, valid, strict=True):
+        if not (ok and math.isfinite(x) and math.isfinite(y)):
+            continue
+        x0, x1 = max(0, int(x) - reach), min(width, int(x) + reach + 2)
+        y0, y1 = max(0, int(y) - reach), min(height, int(y) + reach + 2)
+        if x0 >= x1 or y0 >= y1:
+            continue
+        gx = np.exp(-0.5 * ((np.arange(x0, x1) - x) / std) ** 2)
+        gy = np.exp(-0.5 * ((np.arange(y0, y1) - y) / std) ** 2)
+        np.maximum(score[y0:y1, x0:x1], gy[:, None] * gx[None, :], out=score[y0:y1, x0:x1])
+    return np.clip(np.rint(255.0 * score), 0, 255).astype(np.uint8)
+
+
+def render_keypoint_images(sequence: Sequence, **kwargs) -> np.ndarray:
+    """(T, C, H, W) keypoint score maps of a sequence's detections (tail, tip, body)."""
+    pts = np.concatenate(
+        [sequence.tail[:, :, None], sequence.tip[:, :, None], sequence.body], axis=2
+    )
+    valid = np.concatenate(
+        [sequence.tail_valid[:, :, None], sequence.tip_valid[:, :, None], sequence.body_valid],
+        axis=2,
+    )
+    num_frames, num_cameras = valid.shape[:2]
+    width, height = (int(v) for v in np.asarray(sequence.image_size)[0])
+    out = np.empty((num_frames, num_cameras, height, width), np.uint8)
+    for t in range(num_frames):
+        for c in range(num_cameras):
+            out[t, c] = render_keypoint_image(
+                pts[t, c], valid[t, c], sequence.image_size[c], **kwargs
+            )
+    return out
 
 
 # ----------------------------------------------------------------------------------

@@ -42,6 +42,7 @@ from jaxneedle.contract import Sequence
 __all__ = [
     "SCENES",
     "MOTIONS",
+    "DETECTION_IMAGES",
     "SceneConfig",
     "Faults",
     "Simulation",
@@ -53,6 +54,9 @@ __all__ = [
 SCENES = ("paper", "mono", "hd")
 #: Built-in motion names.
 MOTIONS = ("static", "moving")
+#: What ``sequence.detection_image`` holds when rendering: a needle-segmentation output
+#: (the whole arc) or a keypoint score map of the frame's detections (five blobs).
+DETECTION_IMAGES = ("segmentation", "keypoints")
 
 #: Points closer than this to the camera plane (metres) count as behind the camera.
 _MIN_DEPTH_M = 1e-6
@@ -430,6 +434,7 @@ def simulate(
     drop_rate: float = 0.0,
     include_init_pose: bool = False,
     render: bool = False,
+    detection_image: str = "segmentation",
 ) -> Simulation:
     """Simulate a needle-tracking sequence with ground truth.
 
@@ -467,6 +472,11 @@ def simulate(
       drop_rate: shortcut for ``faults.drop_rate``.
       include_init_pose: put ``gt_pose[0]`` into ``sequence.init_pose``.
       render: also render RGB frames (``images``) and ``sequence.detection_image``.
+      detection_image: what the detection image holds (:data:`DETECTION_IMAGES`):
+        ``"segmentation"``, a segmentation network's arc mask with gaps, ragged edges
+        and false blobs (``render.render_detection_image``), or ``"keypoints"``, a
+        keypoint network's score map with a blob at each reported point, outliers
+        included (``render.render_keypoint_image``).
 
     Returns:
       The :class:`Simulation`.
@@ -476,6 +486,10 @@ def simulate(
     """
     if motion not in MOTIONS:
         raise ValueError(f"motion: expected one of {MOTIONS}, got {motion!r}")
+    if detection_image not in DETECTION_IMAGES:
+        raise ValueError(
+            f"detection_image: expected one of {DETECTION_IMAGES}, got {detection_image!r}"
+        )
     if isinstance(num_frames, bool) or int(num_frames) != num_frames or num_frames < 1:
         raise ValueError(f"num_frames: expected an int >= 1, got {num_frames!r}")
     if isinstance(num_body, bool) or int(num_body) != num_body or num_body < 0:
@@ -601,6 +615,7 @@ def simulate(
 
     body_angle_rad = np.where(valid[..., 2:], body_angle, np.nan)
 
+    detection_image_kind = detection_image
     images = detection_image = None
     if render:
         from jaxneedle import render as _render
@@ -632,6 +647,8 @@ def simulate(
         gt_pose=gt_pose,
         detection_image=detection_image,
     )
+    if render and detection_image_kind == "keypoints":
+        sequence = sequence._replace(detection_image=_render.render_keypoint_images(sequence))
     return Simulation(
         sequence=sequence,
         images=images,

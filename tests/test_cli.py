@@ -346,12 +346,13 @@ def test_simulate_wiring(tmp_path, capsys, monkeypatch):
         "sigma_px": 1.0,
         "seed": 4,
         "render": False,
+        "detection_image": "segmentation",
     }
     assert f"wrote {out_path} (3 frames, 2 cameras, 3 body slots)" in out
     np.testing.assert_array_equal(contract.load_sequence(out_path).tail, seq.tail)
     argv = ["simulate", "-o", out_path, "--scene", "hd", "--frames", "3", "--sigma", "0.5"]
     argv += ["--radius-m", "0.01", "--arc-rad", "3.1", "--outliers", "0.1", "--drop", "0.2"]
-    code, _, _ = run([*argv, "--render"], capsys)
+    code, _, _ = run([*argv, "--render", "--detection-image", "keypoints"], capsys)
     assert code == 0
     assert calls[-1] == {
         "scene": "hd",
@@ -360,6 +361,7 @@ def test_simulate_wiring(tmp_path, capsys, monkeypatch):
         "sigma_px": 0.5,
         "seed": 0,
         "render": True,
+        "detection_image": "keypoints",
         "radius_m": 0.01,
         "arc_rad": 3.1,
         "outlier_rate": 0.1,

@@ -147,3 +147,12 @@ def test_regrasp_fails_off_the_needle_and_when_tilted():
 def test_parse_markdown_table():
     text = "x\n| a | b |\n|---|---|\n| 1 | 2 ± 3 |\n\nafter"
     assert experiments.parse_markdown_table(text) == [["a", "b"], ["1", "2 ± 3"]]
+
+
+def test_table_rows_map_to_presets_and_detection_images():
+    assert experiments.row_model("nccs") == ("nccs", "keypoints")
+    assert experiments.row_model("nccs-seg") == ("nccs", "segmentation")
+    assert experiments.row_model("2pt+em") == ("2pt+em", None)
+    assert "nccs-seg" in experiments.FULL.models
+    with pytest.raises(ValueError, match="models"):
+        experiments.ExperimentConfig(models=("2pt+em", "no-such-model"))

@@ -14,6 +14,7 @@ from jaxneedle.render import (
     render_background,
     render_detection_image,
     render_frame,
+    render_keypoint_image,
     render_sequence,
 )
 from jaxneedle.simulator import scene_config, simulate
@@ -198,3 +199,22 @@ def test_needle_width_scales_with_image_size():
     assert default_needle_width_px((256, 256)) == pytest.approx(2.0)
     assert default_needle_width_px((1920, 1080)) == pytest.approx(2.0 * 1080 / 256)
     assert math.isclose(default_needle_width_px((64, 64)), 1.0)
+
+
+def test_keypoint_image_is_a_unit_peak_gaussian_per_valid_point():
+    pts = np.array([[40.3, 60.7], [200.0, 30.5], [100.0, 100.0]])
+    valid = np.array([True, True, False])
+    img = render_keypoint_image(pts, valid, (256, 128), blob_std_px=2.0)
+    assert img.shape == (128, 256) and img.dtype == np.uint8
+    ys, xs = np.mgrid[0:128, 0:256]
+    want = np.zeros((128, 256))
+    for (x, y), ok in zip(pts, valid, strict=True):
+        if ok:
+            want = np.maximum(want, np.exp(-0.5 * ((xs - x) ** 2 + (ys - y) ** 2) / 4.0))
+    want[want < np.exp(-0.5 * 16.0)] = 0.0  # beyond the drawn 4-std window
+    np.testing.assert_allclose(img.astype(float), 255.0 * want, atol=1.0)
+    assert img[100, 100] == 0  # the invalid point draws nothing
+    with pytest.raises(ValueError, match="blob_std_px"):
+        render_keypoint_image(pts, valid, (256, 128), blob_std_px=0.0)
+    with pytest.raises(ValueError, match="valid"):
+        render_keypoint_image(pts, valid[:2], (256, 128))

@@ -449,6 +449,7 @@ def test_action_bias():
         (dict(faults=Faults(action_bias=(1.0, 2.0))), "action_bias"),
         (dict(faults=Faults(occlusion_arc=(1.0, 0.5))), "occlusion_arc"),
         (dict(faults={"drop_rate": 0.1}), "faults"),
+        (dict(render=True, detection_image="mask"), "detection_image"),
     ],
 )
 def test_bad_arguments_raise(kwargs, match):
@@ -465,3 +466,21 @@ def test_render_fills_images():
     plain = simulate("paper", "moving", num_frames=3).sequence
     np.testing.assert_array_equal(plain.body, sim.sequence.body)
     assert simulate("paper", num_frames=2).images is None
+
+
+def test_keypoint_detection_image_has_a_blob_at_each_detection():
+    sim = simulate("paper", "moving", num_frames=3, sigma_px=1.0, render=True,
+                   detection_image="keypoints")  # fmt: skip
+    seq = sim.sequence
+    seg = simulate("paper", "moving", num_frames=3, sigma_px=1.0, render=True).sequence
+    # Same seeded detections and RGB frames; only the detection image differs.
+    np.testing.assert_array_equal(seq.body, seg.body)
+    assert seq.detection_image.shape == seg.detection_image.shape
+    assert not np.array_equal(seq.detection_image, seg.detection_image)
+    for t in range(3):
+        for c in range(2):
+            img = seq.detection_image[t, c]
+            pts = np.concatenate([seq.tail[t, c][None], seq.tip[t, c][None], seq.body[t, c]])
+            for x, y in pts:  # the nearest pixel to every detection is near the peak
+                assert img[int(round(y)), int(round(x))] > 150
+            assert np.mean(img > 127) < 0.01  # five small blobs, nothing else

@@ -4,6 +4,16 @@ detections, (centre, semi-axes, angle), against the particle's projected ellipse
 The fit is done once per frame (``prepare_ep``); cameras whose fit is not an ellipse
 contribute nothing (status in the features).  A particle whose projection is not an
 ellipse (edge-on) gets ``NOT_ELLIPSE_LOG_LIKELIHOOD``.
+
+The residual's covariance is derived from the pixel noise, per frame and camera:
+``S = sigma^2 J J^T + diag(ep_std^2)`` with ``J`` the Jacobian of the fitted parameters
+with respect to the detected pixels (``jax.jacfwd`` through the fit).  Five points on a
+short arc pin the ellipse down poorly, and how poorly depends on where they lie: at
+sigma = 1 px on the paper scene the fitted centre and major axis are off by 3-4 px in
+the median and by 35-40 px at the 90th percentile.  A fixed ``ep_std`` of a few pixels
+makes the filter trust a wild fit and jump to whichever circle pose it favours; with
+``S`` the same fit counts for what it is worth.  ``ep_std`` is the floor (model error
+beyond pixel noise).
 """
 
 from __future__ import annotations
@@ -25,6 +35,8 @@ NOT_ELLIPSE_LOG_LIKELIHOOD = -50.0
 
 class EllipseFeatures(NamedTuple):
     params: Array  # (C, 5) fitted centre x, y, major, minor (px), angle (rad)
+    whitening: Array  # (C, 5, 5) W with W^T W = S^-1 (S: the residual covariance)
+    log_norm: Array  # (C,) -0.5 log det(2 pi S)
     ok: Array  # (C,) bool: the fit is an ellipse
     status: Array  # (C,) int32 fit status (see ellipse_fit.EllipseFit)
 
@@ -42,11 +54,38 @@ def _as_vector(e: conic.Ellipse) -> Array:
     return jnp.concatenate([e.center_px, e.semi_axes_px, e.angle_rad[None]])
 
 
-def prepare_ep(frame: Frame) -> EllipseFeatures:
+def _fit_vector(pts: Array, valid: Array) -> tuple[Array, Array]:
+    fit = ellipse_fit.fit_ellipse_direct(pts, valid)
+    return _as_vector(fit.ellipse), fit.status
+
+
+def fit_covariance(pts: Array, valid: Array, sigma_px: Array, floor_std: Array) -> Array:
+    """(5, 5) covariance of the fitted parameters: ``sigma^2 J J^T + diag(floor^2)``.
+
+    ``J`` (5, 2K) is the Jacobian of the fit with respect to the pixels; invalid points
+    do not enter the fit, so their columns are zero.  Where the fit is not an ellipse
+    the result is finite but meaningless (the term is switched off there).
+    """
+    jac = jax.jacfwd(lambda q: _fit_vector(q, valid)[0])(pts)  # (5, K, 2)
+    jac = jnp.where(jnp.isfinite(jac), jac, 0.0).reshape(5, -1)
+    return sigma_px**2 * jac @ jac.T + jnp.diag(floor_std**2)
+
+
+def prepare_ep(frame: Frame, params: ObsParams) -> EllipseFeatures:
     pts, valid = frame_points(frame)
-    fit = jax.vmap(ellipse_fit.fit_ellipse_direct)(pts, valid)
-    vec = jax.vmap(_as_vector)(fit.ellipse)
-    return EllipseFeatures(params=vec, ok=fit.status == 0, status=fit.status)
+
+    def one_camera(p, v, sigma):
+        vec, status = _fit_vector(p, v)
+        ok = status == 0
+        cov = fit_covariance(p, v, sigma, params.ep_std)
+        cov = jnp.where(ok, cov, jnp.diag(params.ep_std**2))
+        chol = jnp.linalg.cholesky(0.5 * (cov + cov.T))
+        whitening = jax.scipy.linalg.solve_triangular(chol, jnp.eye(5, dtype=cov.dtype), lower=True)
+        log_norm = -jnp.sum(jnp.log(jnp.diagonal(chol))) - 2.5 * LOG_2PI
+        return vec, whitening, log_norm, ok, status
+
+    vec, whitening, log_norm, ok, status = jax.vmap(one_camera)(pts, valid, params.sigma_px)
+    return EllipseFeatures(params=vec, whitening=whitening, log_norm=log_norm, ok=ok, status=status)
 
 
 def wrap_half_pi(angle_rad: Array) -> Array:
@@ -57,16 +96,21 @@ def wrap_half_pi(angle_rad: Array) -> Array:
 def ep_log_likelihood(
     view: NeedleView, feats: EllipseFeatures, scene: Scene, params: ObsParams
 ) -> Array:
-    def one_camera(con_n, k, obs, ok):
+    def one_camera(con_n, k, obs, whitening, log_norm, ok):
         ell, is_ell = conic.conic_to_ellipse(conic.pixel_conic(con_n, k))
         res = obs - _as_vector(ell)
         res = res.at[4].set(wrap_half_pi(res[4]))
-        ll = -0.5 * jnp.sum((res / params.ep_std) ** 2) - jnp.sum(
-            jnp.log(params.ep_std) + 0.5 * LOG_2PI
-        )
+        ll = -0.5 * jnp.sum((whitening @ res) ** 2) + log_norm
         ll = jnp.where(is_ell, ll, NOT_ELLIPSE_LOG_LIKELIHOOD)
         return jnp.where(ok, ll, 0.0)
 
     return jnp.sum(
-        jax.vmap(one_camera)(view.conic_normalized, scene.intrinsics, feats.params, feats.ok)
+        jax.vmap(one_camera)(
+            view.conic_normalized,
+            scene.intrinsics,
+            feats.params,
+            feats.whitening,
+            feats.log_norm,
+            feats.ok,
+        )
     )

@@ -10,7 +10,8 @@ from jax import Array
 
 class ObsParams(NamedTuple):
     sigma_px: Array  # (C,) pixel noise std per camera
-    ep_std: Array  # (5,) ellipse-parameter std: centre x, y (px), major, minor (px), angle (rad)
+    # (5,) ellipse-parameter std floor beyond pixel noise: x, y, major, minor (px), angle (rad)
+    ep_std: Array
     pose_std: Array  # (6,) reconstructed-pose std: position (m), rotation (rad)
     outlier_prob: Array  # () weight of the uniform outlier component (`robust`)
     nccs_gain: Array  # () log-weight per unit of normalised cross-correlation

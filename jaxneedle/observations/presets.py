@@ -106,7 +106,7 @@ def prepare(model: ObservationModel, frame: Frame, scene: Scene, params: ObsPara
         body_px=body_px,
         body_valid=body_valid,
         body_normalized=body_n,
-        ellipse=ep.prepare_ep(frame) if model.ellipse else None,
+        ellipse=ep.prepare_ep(frame, params) if model.ellipse else None,
         pose=pose.prepare_pose(frame, scene) if model.pose else None,
         nccs=nccs.prepare_nccs(frame, params) if model.nccs else None,
     )
