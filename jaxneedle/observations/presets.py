@@ -101,6 +101,10 @@ def prepare(model: ObservationModel, frame: Frame, scene: Scene, params: ObsPara
     if model.tip_as_body:
         body_px = jnp.concatenate([body_px, frame.tip_px[:, None]], axis=1)
         body_valid = jnp.concatenate([body_valid, frame.tip_valid[:, None]], axis=1)
+    if model.body == "fps":
+        body_px, body_valid = fps.order_along_arc(
+            body_px, body_valid, frame.tail_px, frame.tail_valid
+        )
     body_n = jax.vmap(camera.normalized_from_pixel)(body_px, scene.intrinsics)
     return Features(
         body_px=body_px,

@@ -1,4 +1,4 @@
-"""The ellipse-parameter term's covariance, derived from the pixel noise."""
+"""The EP term's covariance (derived from the pixel noise) and the FPS registration."""
 
 from __future__ import annotations
 
@@ -96,3 +96,24 @@ def test_whitened_fit_error_is_chi_squared_with_five_dof(x64):
     cov_short = ep.fit_covariance(jnp.asarray(short), jnp.ones(5, bool), 1.0, jnp.zeros(5))
     cov_long = ep.fit_covariance(jnp.asarray(truth), jnp.ones(5, bool), 1.0, jnp.zeros(5))
     assert float(cov_short[2, 2]) > 10.0 * float(cov_long[2, 2])
+
+
+def test_fps_orders_body_points_from_the_tail_and_spaces_the_valid_ones():
+    from jaxneedle.observations import fps
+
+    tail = jnp.asarray([[0.0, 0.0], [5.0, 5.0]])
+    body = jnp.asarray(
+        [[[30.0, 0.0], [10.0, 0.0], [20.0, 0.0]], [[9.0, 9.0], [7.0, 7.0], [1e3, 1e3]]]
+    )
+    valid = jnp.asarray([[True, True, True], [True, True, False]])
+    px, ok = fps.order_along_arc(body, valid, tail, jnp.asarray([True, True]))
+    np.testing.assert_array_equal(np.asarray(px[0, :, 0]), [10.0, 20.0, 30.0])
+    np.testing.assert_array_equal(np.asarray(px[1, :2]), [[7.0, 7.0], [9.0, 9.0]])
+    np.testing.assert_array_equal(np.asarray(ok), [[True] * 3, [True, True, False]])
+    arc = 3.0
+    angles = np.asarray(fps.registered_angles(ok, arc))
+    np.testing.assert_allclose(angles[0], [0.75, 1.5, 2.25])
+    np.testing.assert_allclose(angles[1, :2], [1.0, 2.0])  # two valid points: thirds
+    # Without a tail the detector's order is kept.
+    px2, _ = fps.order_along_arc(body, valid, tail, jnp.asarray([False, True]))
+    np.testing.assert_array_equal(np.asarray(px2[0]), np.asarray(body[0]))
