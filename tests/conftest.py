@@ -16,11 +16,20 @@ step before frame 0, so ``actions[0]`` moves it onto ``gt_pose[0]``.
 from __future__ import annotations
 
 import cv2
+import jax
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, settings
 
 from jaxneedle.contract import Sequence
+
+
+@pytest.fixture
+def x64():
+    """Run one test in float64 and restore the previous setting afterwards."""
+    with jax.enable_x64(True):
+        yield
+
 
 # Fixed seeds everywhere (derandomize): a failure reproduces on every run and machine.
 settings.register_profile(

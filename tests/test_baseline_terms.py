@@ -5,18 +5,10 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 from jaxneedle.geometry import ellipse_fit
 from jaxneedle.observations import default_obs_params, ep
 from jaxneedle.types import Frame
-
-
-@pytest.fixture
-def x64():
-    jax.config.update("jax_enable_x64", True)
-    yield
-    jax.config.update("jax_enable_x64", False)
 
 
 def _arc_points(t):

@@ -6,18 +6,9 @@ import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
-import pytest
 
 from jaxneedle import needle
 from jaxneedle.geometry import camera, so3
-
-
-@pytest.fixture
-def x64():
-    """Run one test in float64 and restore the previous setting afterwards."""
-    with jax.enable_x64(True):
-        yield
-
 
 IMAGE_SIZES = np.array([(256, 256), (512, 512), (640, 480), (1024, 768), (1280, 720), (1920, 1080)])
 

@@ -22,13 +22,6 @@ NUM_CASES = 512
 NUM_BODY = 5
 
 
-@pytest.fixture
-def x64():
-    jax.config.update("jax_enable_x64", True)
-    yield
-    jax.config.update("jax_enable_x64", False)
-
-
 # ---------------------------------------------------------------- NumPy references
 
 

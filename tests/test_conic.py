@@ -21,13 +21,6 @@ from jaxneedle.types import Scene
 PI = np.pi
 
 
-@pytest.fixture
-def x64():
-    """Run one test in float64 and restore the previous setting afterwards."""
-    with jax.enable_x64(True):
-        yield
-
-
 # ---------------------------------------------------------------- random needles
 
 

@@ -20,14 +20,6 @@ from jaxneedle.geometry.ellipse_fit import (
     fit_ellipse_fitzgibbon,
 )
 
-
-@pytest.fixture
-def x64():
-    jax.config.update("jax_enable_x64", True)
-    yield
-    jax.config.update("jax_enable_x64", False)
-
-
 # Every test runs its point sets through ONE compiled, vmapped value-and-gradient
 # function per fit and dtype, padded to (B_PAD, K_PAD) with invalid garbage rows: few
 # compilations (the costly part on 2 shared cores), and padding is exercised throughout.

@@ -12,14 +12,6 @@ from hypothesis import strategies as st
 
 from jaxneedle.geometry import so3
 
-
-@pytest.fixture
-def x64():
-    """Run one test in float64 and restore the previous setting afterwards."""
-    with jax.enable_x64(True):
-        yield
-
-
 # One compiled version per function (eager dispatch of many tiny ops is slow).
 exp_batch = jax.jit(jax.vmap(so3.exp))
 log_batch = jax.jit(jax.vmap(so3.log))
