@@ -21,7 +21,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from jaxneedle import api  # noqa: E402
+from jaxneedle import api, contract  # noqa: E402
 from jaxneedle.metrics import pose_errors  # noqa: E402
 from jaxneedle.simulator import Faults, simulate  # noqa: E402
 
@@ -95,8 +95,7 @@ def main(argv=None) -> int:
             "rotation_frames_median": float(np.median(rot)),
         }
     out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"rows": rows, "summary": summary}, indent=2))
+    contract.write_text_atomic(out, json.dumps({"rows": rows, "summary": summary}, indent=2))
     print(f"wrote {out}")
     return 0
 

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import platform
 import sys
 import time
@@ -215,10 +214,7 @@ def main(argv=None) -> int:
             f"{s['position_error_mm_first_block']:.3f}/{s['position_error_mm_last_block']:.3f} mm"
         )
     out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(report, indent=2))
-    os.replace(tmp, out)
+    contract.write_text_atomic(out, json.dumps(report, indent=2))
     print(f"wrote {out}")
     return 0
 

@@ -658,9 +658,8 @@ def print_section(section: str, result: dict, command: str, stream=None) -> str:
 
 
 def write_json(path: Path, result: dict) -> None:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(result, indent=2, default=_json_default) + "\n")
+    """``result`` as JSON at ``path``, written atomically."""
+    contract.write_text_atomic(path, json.dumps(result, indent=2, default=_json_default) + "\n")
 
 
 def _json_default(obj):
@@ -755,12 +754,13 @@ def run_suite(out_dir, quick: bool = False, sections=None, stream=None) -> dict:
         texts.append(print_section(name, results[name], command, stream))
     headline = _headline(results)
     summary_path = out / "summary.md"
-    summary_path.write_text(
+    contract.write_text_atomic(
+        summary_path,
         "# jaxneedle benchmarks\n\n"
         + "\n".join(f"- {k}: {_fmt_extra(v)}" for k, v in headline.items())
         + "\n\n"
         + "\n\n".join(texts)
-        + "\n"
+        + "\n",
     )
     files.append(str(summary_path))
     line = "bench: " + ", ".join(f"{k} {_fmt_extra(v)}" for k, v in headline.items())

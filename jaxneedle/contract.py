@@ -699,29 +699,16 @@ def check_output_path(path: str | os.PathLike[str]) -> Path:
     return target
 
 
-def _atomic_savez(
-    path: str | os.PathLike[str], arrays: dict[str, np.ndarray], *, compressed: bool = False
-) -> Path:
-    """Writes ``arrays`` to ``path`` atomically; the one writer behind every save.
-
-    The data goes to a fresh temporary file in the target directory (created with
-    mode 0o666 minus the umask, like an ordinary file), is flushed and ``fsync``-ed,
-    then ``os.replace``-d onto ``path``; on any failure the temporary file is removed
-    and an existing ``path`` is left untouched.  Writing through a file object keeps
-    NumPy from appending a second ``.npz`` suffix.
-    """
-    target = check_output_path(path)
-    for key, value in arrays.items():
-        if not isinstance(value, np.ndarray) or value.dtype.kind == "O":
-            raise ContractError(f"{key}: refusing to write a non-array or object array")
+def _atomic_write(target: Path, write, mode: str = "wb") -> Path:
+    """Writes ``target`` atomically: ``write(fh)`` fills a fresh temporary file in the
+    target directory (created with mode 0o666 minus the umask, like an ordinary file),
+    which is flushed and ``fsync``-ed, then ``os.replace``-d onto ``target``; on any
+    failure the temporary file is removed and an existing ``target`` is left untouched."""
     tmp = target.parent / f".{target.name}.{secrets.token_hex(8)}.tmp"
     fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
     try:
-        with os.fdopen(fd, "wb") as fh:
-            if compressed:
-                np.savez_compressed(fh, **arrays)
-            else:
-                np.savez(fh, **arrays)
+        with os.fdopen(fd, mode, **({} if "b" in mode else {"encoding": "utf-8"})) as fh:
+            write(fh)
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, target)
@@ -733,6 +720,29 @@ def _atomic_savez(
         raise
     _fsync_directory(target.parent)
     return target
+
+
+def write_text_atomic(path: str | os.PathLike[str], text: str) -> Path:
+    """Writes a UTF-8 text file (JSON, markdown) atomically, creating its directory;
+    a failed or interrupted write never leaves a partial file behind."""
+    target = Path(os.fspath(path))
+    target.parent.mkdir(parents=True, exist_ok=True)
+    return _atomic_write(target, lambda fh: fh.write(text), mode="w")
+
+
+def _atomic_savez(
+    path: str | os.PathLike[str], arrays: dict[str, np.ndarray], *, compressed: bool = False
+) -> Path:
+    """Writes ``arrays`` to ``path`` atomically (``_atomic_write``); the one writer behind
+    every save.  Writing through a file object keeps NumPy from appending a second
+    ``.npz`` suffix.
+    """
+    target = check_output_path(path)
+    for key, value in arrays.items():
+        if not isinstance(value, np.ndarray) or value.dtype.kind == "O":
+            raise ContractError(f"{key}: refusing to write a non-array or object array")
+    savez = np.savez_compressed if compressed else np.savez
+    return _atomic_write(target, lambda fh: savez(fh, **arrays))
 
 
 def _fsync_directory(directory: Path) -> None:

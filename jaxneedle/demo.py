@@ -10,18 +10,16 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 
+from jaxneedle import contract
+
 
 def _write_json(path: Path, payload: dict) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(payload, f, indent=2)
-    os.replace(tmp, path)
+    contract.write_text_atomic(path, json.dumps(payload, indent=2))
 
 
 def run_demo(
@@ -44,7 +42,7 @@ def run_demo(
     """
     from tqdm.auto import tqdm
 
-    from jaxneedle import api, contract, metrics
+    from jaxneedle import api, metrics
     from jaxneedle.detect import detect_sequence
     from jaxneedle.overlay import plot_tracking, write_overlays
     from jaxneedle.simulator import simulate

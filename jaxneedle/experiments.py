@@ -44,7 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxneedle import crlb
+from jaxneedle import contract, crlb
 from jaxneedle.metrics import axis_angle_to_matrix, pose_errors
 from jaxneedle.observations.presets import PAPER_MODELS, PRESETS, get_model
 from jaxneedle.regrasp import LARGE_NEEDLE_DRIVER, simulate_grasp
@@ -673,7 +673,7 @@ def reproduce(
         *[f"- {k}: {v}" for k, v in targets.items()],
         "",
     ]
-    (out / "results.md").write_text("\n".join(md), encoding="utf-8")
+    contract.write_text_atomic(out / "results.md", "\n".join(md))
     files = ["results.md", "results.json"] + _plots(cfg, cells, regrasp, out)
     payload = {
         "config": dataclasses.asdict(cfg),
@@ -687,7 +687,7 @@ def reproduce(
         "paper_table2": {str(k): v for k, v in PAPER_TABLE2.items()},
         "wall_s": wall,
     }
-    (out / "results.json").write_text(json.dumps(payload, indent=1), encoding="utf-8")
+    contract.write_text_atomic(out / "results.json", json.dumps(payload, indent=1))
     met = sum(bool(v) for k, v in targets.items() if k != "cells_checked" and v is not None)
     checked = sum(1 for k, v in targets.items() if k != "cells_checked" and v is not None)
     return {

@@ -575,6 +575,22 @@ def test_atomic_savez_writes_exactly_the_given_name(tmp_path):
         contract._atomic_savez(tmp_path / "y.npz", {"c": np.array([None], dtype=object)})
 
 
+def test_text_writes_are_atomic_and_create_the_directory(tmp_path, monkeypatch):
+    path = tmp_path / "sub" / "results.json"
+    contract.write_text_atomic(path, '{"a": 1}\n')
+    assert path.read_text(encoding="utf-8") == '{"a": 1}\n'
+    assert os.listdir(path.parent) == ["results.json"]
+
+    def boom(src, dst):
+        raise OSError("disk on fire")
+
+    monkeypatch.setattr(contract.os, "replace", boom)
+    with pytest.raises(OSError, match="disk on fire"):
+        contract.write_text_atomic(path, "σ partial")
+    assert path.read_text(encoding="utf-8") == '{"a": 1}\n'
+    assert os.listdir(path.parent) == ["results.json"]
+
+
 # --------------------------------------------------------------------------------------
 # Results
 # --------------------------------------------------------------------------------------
