@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
-from jaxneedle.geometry import so3
+from jaxneedle.geometry import fastmath, so3
 
 #: Clusters whose mean normals are closer than this are one mode (rad).
 MIN_MODE_SEPARATION_RAD = 0.02
@@ -42,52 +42,9 @@ def _unit(v: Array) -> Array:
     return v / jnp.sqrt(jnp.maximum(jnp.sum(v * v), 1e-30))
 
 
-# Cephes asinf (float32): asin(x) = x + x z P(z), z = x^2, for |x| <= 0.5.
-_ASIN_COEFFS = (4.2163199048e-2, 2.4181311049e-2, 4.5470025998e-2, 7.4953002686e-2, 1.6666752422e-1)
-# Cephes atanf (float32): atan(x) = x + x z P(z), z = x^2, for |x| <= tan(pi / 8).
-_ATAN_COEFFS = (8.05374449538e-2, -1.38776856032e-1, 1.99777106478e-1, -3.33329491539e-1)
-_TAN_PI_8 = 0.41421356237309503
-
-
-def _poly(z: Array, coeffs: tuple) -> Array:
-    p = jnp.full_like(z, coeffs[0])
-    for c in coeffs[1:]:
-        p = p * z + c
-    return p
-
-
-def _arccos(c: Array) -> Array:
-    """``arccos`` of values in [-1, 1] from multiply-adds and one sqrt (Cephes acosf).
-
-    XLA (CPU) lowers ``arccos`` / ``arctan2`` to scalar library calls, ~100 ns each;
-    this is elementwise and vectorised, with float32 accuracy.  Other dtypes use
-    ``jnp.arccos``.
-    """
-    if c.dtype != jnp.float32:
-        return jnp.arccos(c)
-    a = jnp.abs(c)
-    big = a > 0.5
-    x = jnp.where(big, jnp.sqrt(jnp.maximum(0.5 * (1.0 - a), 0.0)), a)
-    z = x * x
-    asin_x = x + x * z * _poly(z, _ASIN_COEFFS)
-    acos_abs = jnp.where(big, 2.0 * asin_x, 0.5 * jnp.pi - asin_x)  # arccos(|c|)
-    return jnp.where(c < 0.0, jnp.pi - acos_abs, acos_abs)
-
-
-def _atan_over(t: Array) -> Array:
-    """``arctan(t) / t`` for t >= 0 (1 at t = 0), float32 polynomial (Cephes atanf)."""
-    mid = t > _TAN_PI_8
-    x = jnp.where(mid, (t - 1.0) / (t + 1.0), t)
-    z = x * x
-    atan_x = x + x * z * _poly(z, _ATAN_COEFFS)
-    ratio_small = 1.0 + z * _poly(z, _ATAN_COEFFS)  # atan(t) / t for t <= tan(pi / 8)
-    t_safe = jnp.where(mid, t, 1.0)
-    return jnp.where(mid, (0.25 * jnp.pi + atan_x) / t_safe, ratio_small)
-
-
 def _log_quats(quats: Array) -> Array:
     """(N, 3) axis-angle vectors of (N, 4) unit quaternions: ``so3.axis_angle_from_quat``
-    for every row, float32 without library calls (see ``_arccos``)."""
+    for every row, float32 without library calls (``geometry.fastmath``)."""
     if quats.dtype != jnp.float32:
         return jax.vmap(so3.axis_angle_from_quat)(quats)
     sign = jnp.where(quats[:, 0] < 0.0, -1.0, 1.0)
@@ -103,8 +60,8 @@ def _log_quats(quats: Array) -> Array:
     t_far = jnp.where(near, 0.0, w / n_safe)
     factor = jnp.where(
         near,
-        2.0 * _atan_over(n / w_safe) / w_safe,
-        2.0 * (0.5 * jnp.pi - t_far * _atan_over(t_far)) / n_safe,
+        2.0 * fastmath.atan_over(n / w_safe) / w_safe,
+        2.0 * (0.5 * jnp.pi - t_far * fastmath.atan_over(t_far)) / n_safe,
     )
     return jnp.stack([factor * vk for vk in v], axis=-1)
 
@@ -146,7 +103,7 @@ def split_modes(quats: Array, weights: Array) -> tuple[Array, Array, Array]:
     mass_a, mass_b = sums[3], sums[7]
 
     def spread(w, mass, m):
-        ang2 = _arccos(jnp.clip(dots(m), -1.0, 1.0)) ** 2
+        ang2 = fastmath.arccos(jnp.clip(dots(m), -1.0, 1.0)) ** 2
         return jnp.sqrt(jnp.sum(w * ang2) / jnp.maximum(mass, 1e-30))
 
     sep = jnp.arccos(jnp.clip(m_a @ m_b, -1.0, 1.0))

@@ -193,7 +193,7 @@ def test_fast_rotations_match_so3_and_libm():
     assert np.all(np.isfinite(grad))
     cos = jnp.asarray(np.linspace(-1.0, 1.0, 100001), jnp.float32)
     np.testing.assert_allclose(
-        estimate._arccos(cos), np.arccos(np.asarray(cos, np.float64)), atol=5e-7
+        fastmath.arccos(cos), np.arccos(np.asarray(cos, np.float64)), atol=5e-7
     )
 
 

@@ -1,11 +1,17 @@
-"""Vectorisable float32 sin / cos for the per-particle hot paths.
+"""Vectorisable float32 sin / cos / arccos / arctan for the per-particle hot paths.
 
-On the CPU, XLA lowers ``jnp.sin`` / ``jnp.cos`` to scalar library calls, about 20x the
-cost of a vectorised multiply-add; a kernel evaluated for every particle, body point
-and camera pays that on every call.  ``sin_cos`` is Cephes' ``sinf`` / ``cosf``:
-Cody-Waite reduction by pi / 2 and minimax polynomials on [-pi/4, pi/4], about 1 ulp in
-float32 for |x| < 8192, elementwise multiply-adds and selects only (differentiable
-like any jnp expression).  Other dtypes use ``jnp.sin`` / ``jnp.cos``.
+On the CPU, XLA lowers ``jnp.sin``, ``jnp.cos``, ``jnp.arccos`` and ``jnp.arctan2`` to
+scalar library calls, 20-100x the cost of a vectorised multiply-add; a kernel evaluated
+for every particle, body point and camera pays that on every call.  Here are Cephes'
+float32 polynomials instead, elementwise multiply-adds, selects and at most one sqrt
+(differentiable like any jnp expression):
+
+* ``sin_cos``: ``sinf`` / ``cosf``, Cody-Waite reduction by pi / 2 and minimax
+  polynomials on [-pi/4, pi/4], about 1 ulp for |x| < 8192;
+* ``arccos``: ``acosf`` (via ``asinf``);
+* ``atan_over``: ``atanf(t) / t``, the factor of a quaternion logarithm.
+
+Other dtypes use the ``jnp`` functions (``arccos``, ``sin_cos``).
 """
 
 from __future__ import annotations
@@ -48,3 +54,42 @@ def sin_cos(x: Array) -> tuple[Array, Array]:
         s, c, _ = sin_cos_reduced(x)
         return s, c
     return jnp.sin(x), jnp.cos(x)
+
+
+# Cephes asinf (float32): asin(x) = x + x z P(z), z = x^2, for |x| <= 0.5.
+_ASIN_COEFFS = (4.2163199048e-2, 2.4181311049e-2, 4.5470025998e-2, 7.4953002686e-2, 1.6666752422e-1)
+# Cephes atanf (float32): atan(x) = x + x z P(z), z = x^2, for |x| <= tan(pi / 8).
+_ATAN_COEFFS = (8.05374449538e-2, -1.38776856032e-1, 1.99777106478e-1, -3.33329491539e-1)
+_TAN_PI_8 = 0.41421356237309503
+
+
+def _poly(z: Array, coeffs: tuple) -> Array:
+    p = jnp.full_like(z, coeffs[0])
+    for c in coeffs[1:]:
+        p = p * z + c
+    return p
+
+
+def arccos(c: Array) -> Array:
+    """``arccos`` of values in [-1, 1] (Cephes acosf) for float32; ``jnp.arccos`` for
+    other dtypes."""
+    if c.dtype != jnp.float32:
+        return jnp.arccos(c)
+    a = jnp.abs(c)
+    big = a > 0.5
+    x = jnp.where(big, jnp.sqrt(jnp.maximum(0.5 * (1.0 - a), 0.0)), a)
+    z = x * x
+    asin_x = x + x * z * _poly(z, _ASIN_COEFFS)
+    acos_abs = jnp.where(big, 2.0 * asin_x, 0.5 * jnp.pi - asin_x)  # arccos(|c|)
+    return jnp.where(c < 0.0, jnp.pi - acos_abs, acos_abs)
+
+
+def atan_over(t: Array) -> Array:
+    """``arctan(t) / t`` for float32 t >= 0 (1 at t = 0), Cephes atanf."""
+    mid = t > _TAN_PI_8
+    x = jnp.where(mid, (t - 1.0) / (t + 1.0), t)
+    z = x * x
+    atan_x = x + x * z * _poly(z, _ATAN_COEFFS)
+    ratio_small = 1.0 + z * _poly(z, _ATAN_COEFFS)  # atan(t) / t for t <= tan(pi / 8)
+    t_safe = jnp.where(mid, t, 1.0)
+    return jnp.where(mid, (0.25 * jnp.pi + atan_x) / t_safe, ratio_small)
