@@ -177,7 +177,7 @@ class ExperimentConfig:
             )
 
 
-#: The default run: the paper's 5000 particles, 40 frames per trial (about 15 minutes on
+#: The default run: the paper's 5000 particles, 40 frames per trial (about 9 minutes on
 #: two CPU cores; see the README).  The filter is given the simulator's true kinematic
 #: noise as its motion noise (the setting the bound assumes).
 FULL = ExperimentConfig()
