@@ -73,26 +73,24 @@ def split_modes(quats: Array, weights: Array) -> tuple[Array, Array, Array]:
       (in_dominant (N,) bool, dominant weight (), bimodal () bool)
     """
     n = _normals(quats)
-    nx, ny, nz = n[:, 0], n[:, 1], n[:, 2]
+    nx, ny, nz = n.T
 
     def dots(m):
         return nx * m[0] + ny * m[1] + nz * m[2]
 
-    m_a = n[jnp.argmax(weights)]
+    m_a = n[fastmath.first_argmax(weights)]
     # Seed B at the heaviest-mass point far from A: the particle least aligned with A
     # among those carrying non-negligible weight.
     significant = weights > 1e-4 * jnp.max(weights)
-    m_b = n[jnp.argmin(jnp.where(significant, dots(m_a), jnp.inf))]
+    m_b = n[fastmath.first_argmax(jnp.where(significant, -dots(m_a), -jnp.inf))]
 
     def cluster_sums(in_a):
-        # One reduction for both clusters' weighted normal sums and masses.
+        # Both clusters' weighted normal sums and masses, each its own sum: XLA fuses
+        # them into one pass; stacking the eight rows first made a slow concatenation.
         w_a = jnp.where(in_a, weights, 0.0)
         w_b = jnp.where(in_a, 0.0, weights)
-        sums = jnp.sum(
-            jnp.stack([w_a * nx, w_a * ny, w_a * nz, w_a, w_b * nx, w_b * ny, w_b * nz, w_b]),
-            axis=1,
-        )
-        return w_a, w_b, sums
+        rows = (w_a * nx, w_a * ny, w_a * nz, w_a, w_b * nx, w_b * ny, w_b * nz, w_b)
+        return w_a, w_b, jnp.stack([jnp.sum(r) for r in rows])
 
     for _ in range(KMEANS_ITERATIONS):
         _, _, sums = cluster_sums(dots(m_a) >= dots(m_b))

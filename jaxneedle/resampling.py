@@ -4,6 +4,12 @@ Everything works on unnormalised log-weights.  NaN log-weights count as -inf; if
 weight is -inf the weights are treated as uniform (the caller flags the collapse).
 The cumulative sum is renormalised by its last entry and indices are clipped, so float32
 round-off can never select an index past the end.
+
+The prefix sums and maxima are ``lax.associative_scan`` trees rather than ``jnp.cumsum``
+/ ``lax.cummax``: XLA:CPU lowers those to reduce-windows that cost 1.5-3x as much at
+N = 5000.  The integer sum and the maximum are exact in any order, so they are the same
+numbers; the float cdf is rounded as a pairwise tree (error O(log N) ulp, against
+O(N) for a left-to-right sum).
 """
 
 from __future__ import annotations
@@ -36,6 +42,13 @@ def ess(log_weights: Array) -> Array:
     return jnp.exp(-logsumexp(2.0 * lw))
 
 
+def cdf(weights: Array) -> Array:
+    """Cumulative sums of (N,) non-negative weights, divided by their total (a pairwise
+    tree: see the module docstring)."""
+    c = lax.associative_scan(jnp.add, weights)
+    return c / c[-1]
+
+
 def _indices_from_uniforms(log_weights: Array, u: Array) -> Array:
     """Ancestor indices ``searchsorted(cdf, u, side="right")`` for stratum uniforms.
 
@@ -49,24 +62,22 @@ def _indices_from_uniforms(log_weights: Array, u: Array) -> Array:
     """
     n = log_weights.shape[0]
     lw, _ = normalize(log_weights)
-    w = jnp.exp(lw)
-    cdf = jnp.cumsum(w)
-    cdf = cdf / cdf[-1]
-    u = u.astype(cdf.dtype)
+    c = cdf(jnp.exp(lw))
+    u = u.astype(c.dtype)
     # c_i = #{j : u_j < cdf_i}: all j below the window count, none above it.
-    base = jnp.clip(jnp.floor(cdf * n).astype(jnp.int32) - 2, 0, n)
+    base = jnp.clip(jnp.floor(c * n).astype(jnp.int32) - 2, 0, n)
 
     def window(offset, count):
         j = base + offset
-        below = (j < n) & (u[jnp.clip(j, 0, n - 1)] < cdf)
+        below = (j < n) & (u[jnp.clip(j, 0, n - 1)] < c)
         return count + below.astype(jnp.int32)
 
     # A loop, not a Python unroll: its operands are materialised, so XLA does not
     # recompute the uniforms (a hash each) inside every one of the five gathers.
     count = lax.fori_loop(0, 5, window, base)
-    count = lax.cummax(count)  # monotone even if the float cumsum is not
+    count = lax.associative_scan(jnp.maximum, count)  # monotone even if the cdf is not
     hist = jnp.zeros((n + 1,), jnp.int32).at[count].add(1)
-    idx = jnp.cumsum(hist[:n])
+    idx = lax.associative_scan(jnp.add, hist[:n])
     return jnp.clip(idx, 0, n - 1)
 
 

@@ -145,11 +145,10 @@ def test_resampling_equals_searchsorted(name, kind):
 
     @jax.jit
     def run(key, lw):
-        w = jnp.exp(resampling.normalize(lw)[0])
-        cdf = jnp.cumsum(w)
+        cdf = resampling.cdf(jnp.exp(resampling.normalize(lw)[0]))
         r = prng.uniform(key, (lw.shape[0],) if name == "stratified" else ())
         u = (jnp.arange(lw.shape[0], dtype=jnp.float32) + r) / lw.shape[0]
-        return resampler(key, lw), cdf / cdf[-1], u
+        return resampler(key, lw), cdf, u
 
     for n in (1, 3, 1000, 20000):
         lw = {
@@ -167,6 +166,19 @@ def test_resampling_equals_searchsorted(name, kind):
         for j in bad:
             lo, hi = sorted((int(idx[j]), int(expected[j])))
             assert np.all(np.abs(cdf[lo:hi] - u[j]) <= 4 * np.finfo(np.float32).eps)
+
+
+def test_resampling_cdf_matches_float64_cumsum():
+    """The pairwise-tree cdf against a float64 cumulative sum: O(log N) ulp."""
+    rng = np.random.default_rng(3)
+    for n in (1, 2, 7, 1000, 20000):
+        w = rng.exponential(size=n) * (rng.random(n) < 0.7)
+        w[0] += 1e-3  # a positive total
+        got = np.asarray(resampling.cdf(jnp.asarray(w, jnp.float32)), np.float64)
+        ref = np.cumsum(w.astype(np.float32).astype(np.float64))
+        ref /= ref[-1]
+        assert got[-1] == 1.0
+        assert np.max(np.abs(got - ref)) <= 4 * np.log2(n + 1) * np.finfo(np.float32).eps
 
 
 def test_fast_rotations_match_so3_and_libm():

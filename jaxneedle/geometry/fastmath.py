@@ -9,7 +9,10 @@ float32 polynomials instead, elementwise multiply-adds, selects and at most one 
 * ``sin_cos``: ``sinf`` / ``cosf``, Cody-Waite reduction by pi / 2 and minimax
   polynomials on [-pi/4, pi/4], about 1 ulp for |x| < 8192;
 * ``arccos``: ``acosf`` (via ``asinf``);
-* ``atan_over``: ``atanf(t) / t``, the factor of a quaternion logarithm.
+* ``atan_over``: ``atanf(t) / t``, the factor of a quaternion logarithm;
+
+and ``first_argmax``, ``jnp.argmax`` as two plain reductions (any dtype): XLA:CPU runs
+argmax's variadic (value, index) reduction as a scalar loop.
 
 Other dtypes use the ``jnp`` functions (``arccos``, ``sin_cos``).
 """
@@ -17,7 +20,7 @@ Other dtypes use the ``jnp`` functions (``arccos``, ``sin_cos``).
 from __future__ import annotations
 
 import jax.numpy as jnp
-from jax import Array
+from jax import Array, lax
 
 _TWO_OVER_PI = 0.6366197723675814
 _PIO2_HI, _PIO2_MID, _PIO2_LO = 1.5703125, 4.837512969970703125e-4, 7.549789954891882e-8
@@ -93,3 +96,10 @@ def atan_over(t: Array) -> Array:
     ratio_small = 1.0 + z * _poly(z, _ATAN_COEFFS)  # atan(t) / t for t <= tan(pi / 8)
     t_safe = jnp.where(mid, t, 1.0)
     return jnp.where(mid, (0.25 * jnp.pi + atan_x) / t_safe, ratio_small)
+
+
+def first_argmax(v: Array) -> Array:
+    """``jnp.argmax(v)`` (the index of the first maximum) of a 1-D array without NaN,
+    as a vectorised max and min (about twice as fast on the CPU at N = 5000)."""
+    index = lax.iota(jnp.int32, v.shape[0])
+    return jnp.min(jnp.where(v == jnp.max(v), index, v.shape[0]))

@@ -10,6 +10,8 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jax import Array
 
+from jaxneedle.geometry import fastmath
+
 
 def _eps(x: Array) -> float:
     return float(jnp.finfo(x.dtype).eps)
@@ -175,7 +177,7 @@ def markley_mean(quats: Array, weights: Array) -> Array:
       (4,) unit quaternion with w >= 0.
     """
     m = jnp.einsum("n,ni,nj->ij", weights, quats, quats)
-    start = quats[jnp.argmax(weights)]
+    start = quats[fastmath.first_argmax(weights)]
     # The start must not be orthogonal to the dominant eigenvector: use the column of M
     # along the start (M start has a component v1 (v1 . start) lambda_1, and the start is
     # a cloud member, so v1 . start = 0 only for a cloud with no mean).
