@@ -160,10 +160,13 @@ def sample_motion(
         scale = jnp.diag(motion_std)
     else:
         scale = psd_cholesky(jnp.diag(motion_std * motion_std) + extra_cov)
-    # noise @ scale^T (with diag(motion_std) exact: one non-zero term per entry): the dot
-    # also materialises the draws, which XLA would otherwise recompute inside every
-    # consumer of every component.
-    return perturb_left(positions, quats, action + noise @ scale.T)
+    # noise @ scale^T as six broadcast multiply-adds (XLA:CPU's dot for a (N, 6) x (6, 6)
+    # product was slower), and the moved particles materialised behind an optimisation
+    # barrier: without it XLA re-fuses the draws and the quaternion product into each of
+    # their many consumers (likelihood, estimate, resampling gather).
+    scale_t = scale.T
+    delta = action + sum(noise[:, j, None] * scale_t[j] for j in range(6))
+    return lax.optimization_barrier(perturb_left(positions, quats, delta))
 
 
 def default_motion_std(pos_m: float = 1e-4, rot_rad: float = 1e-3, dtype=jnp.float32) -> Array:

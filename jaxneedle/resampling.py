@@ -36,10 +36,19 @@ def normalize(log_weights: Array) -> tuple[Array, Array]:
     return lw_norm, total
 
 
+def relative_weights(log_weights: Array) -> Array:
+    """exp(log w - max log w): the weights scaled so the largest is 1 (one reduction,
+    where ``normalize`` needs two); all ones if every weight is -inf or NaN."""
+    lw = sanitize(log_weights)
+    lw_max = jnp.max(lw)
+    return jnp.where(jnp.isfinite(lw_max), jnp.exp(lw - lw_max), jnp.ones_like(lw))
+
+
 def ess(log_weights: Array) -> Array:
-    """Effective sample size 1 / sum w_i^2 from (unnormalised) log-weights."""
-    lw, _ = normalize(log_weights)
-    return jnp.exp(-logsumexp(2.0 * lw))
+    """Effective sample size ``(sum w)^2 / sum w^2`` = ``1 / sum w_i^2`` of the normalised
+    weights, from (unnormalised) log-weights; N if all are -inf."""
+    w = relative_weights(log_weights)
+    return jnp.sum(w) ** 2 / jnp.sum(w * w)  # both sums >= 1: the largest weight is 1
 
 
 def cdf(weights: Array) -> Array:
@@ -61,8 +70,7 @@ def _indices_from_uniforms(log_weights: Array, u: Array) -> Array:
     or binary search, and exactly the same indices.
     """
     n = log_weights.shape[0]
-    lw, _ = normalize(log_weights)
-    c = cdf(jnp.exp(lw))
+    c = cdf(relative_weights(log_weights))
     u = u.astype(c.dtype)
     # c_i = #{j : u_j < cdf_i}: all j below the window count, none above it.
     base = jnp.clip(jnp.floor(c * n).astype(jnp.int32) - 2, 0, n)

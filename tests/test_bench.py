@@ -145,7 +145,7 @@ def test_resampling_equals_searchsorted(name, kind):
 
     @jax.jit
     def run(key, lw):
-        cdf = resampling.cdf(jnp.exp(resampling.normalize(lw)[0]))
+        cdf = resampling.cdf(resampling.relative_weights(lw))
         r = prng.uniform(key, (lw.shape[0],) if name == "stratified" else ())
         u = (jnp.arange(lw.shape[0], dtype=jnp.float32) + r) / lw.shape[0]
         return resampler(key, lw), cdf, u
@@ -166,6 +166,20 @@ def test_resampling_equals_searchsorted(name, kind):
         for j in bad:
             lo, hi = sorted((int(idx[j]), int(expected[j])))
             assert np.all(np.abs(cdf[lo:hi] - u[j]) <= 4 * np.finfo(np.float32).eps)
+
+
+def test_ess_and_relative_weights():
+    """ESS against float64 1 / sum(w^2) of the normalised weights; dead clouds give N."""
+    rng = np.random.default_rng(4)
+    for lw in (rng.normal(size=500) * 4, np.where(rng.random(500) < 0.5, -np.inf, 0.0)):
+        w = np.exp(lw - lw.max())
+        w /= w.sum()
+        got = float(resampling.ess(jnp.asarray(lw, jnp.float32)))
+        assert abs(got - 1.0 / np.sum(w**2)) <= 1e-5 * got
+    dead = jnp.full((7,), -jnp.inf)
+    assert float(resampling.ess(dead)) == 7.0
+    assert float(resampling.ess(dead.at[0].set(jnp.nan))) == 7.0
+    assert np.all(np.asarray(resampling.relative_weights(dead)) == 1.0)
 
 
 def test_resampling_cdf_matches_float64_cumsum():
