@@ -407,8 +407,8 @@ def _update(
     joint = lw_prev + ll
     log_z = logsumexp(joint)
     collapse = ~jnp.isfinite(log_z)
-    lw = jnp.where(collapse, lw_prev, joint)
-    lw = lw - logsumexp(lw)
+    # normalised: joint - log_z, or on a collapse the (normalised) prediction weights
+    lw = jnp.where(collapse, lw_prev, joint - jnp.where(collapse, 0.0, log_z))
     lost_frames, inconsistent = _consistency(
         state.lost_frames, log_z, num_obs, frame, scene, params, config
     )

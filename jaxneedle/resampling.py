@@ -6,7 +6,7 @@ The cumulative sum is renormalised by its last entry and indices are clipped, so
 round-off can never select an index past the end.
 
 The prefix sums and maxima are ``lax.associative_scan`` trees rather than ``jnp.cumsum``
-/ ``lax.cummax``: XLA:CPU lowers those to reduce-windows that cost 1.5-3x as much at
+/ ``lax.cummax``: XLA:CPU lowers those to reduce-windows that took 1.4-3x as long at
 N = 5000.  The integer sum and the maximum are exact in any order, so they are the same
 numbers; the float cdf is rounded as a pairwise tree (error O(log N) ulp, against
 O(N) for a left-to-right sum).
@@ -70,14 +70,14 @@ def _indices_from_uniforms(log_weights: Array, u: Array) -> Array:
     or binary search, and exactly the same indices.
     """
     n = log_weights.shape[0]
-    c = cdf(relative_weights(log_weights))
-    u = u.astype(c.dtype)
+    cum = cdf(relative_weights(log_weights))
+    u = u.astype(cum.dtype)
     # c_i = #{j : u_j < cdf_i}: all j below the window count, none above it.
-    base = jnp.clip(jnp.floor(c * n).astype(jnp.int32) - 2, 0, n)
+    base = jnp.clip(jnp.floor(cum * n).astype(jnp.int32) - 2, 0, n)
 
     def window(offset, count):
         j = base + offset
-        below = (j < n) & (u[jnp.clip(j, 0, n - 1)] < c)
+        below = (j < n) & (u[jnp.clip(j, 0, n - 1)] < cum)
         return count + below.astype(jnp.int32)
 
     # A loop, not a Python unroll: its operands are materialised, so XLA does not
