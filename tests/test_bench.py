@@ -182,6 +182,21 @@ def test_ess_and_relative_weights():
     assert np.all(np.asarray(resampling.relative_weights(dead)) == 1.0)
 
 
+def test_first_argmax_matches_numpy_argmax():
+    """The first maximum, ties and all -inf included, as ``np.argmax``."""
+    rng = np.random.default_rng(5)
+    cases = (
+        rng.normal(size=1000),
+        np.array([3.0, 1.0, 3.0, 3.0]),
+        np.full(5, -np.inf),
+        rng.integers(0, 4, 50).astype(float),
+        np.array([-np.inf, 2.0, np.inf, np.inf]),
+    )
+    for v in cases:
+        v32 = v.astype(np.float32)
+        assert int(fastmath.first_argmax(jnp.asarray(v32))) == int(np.argmax(v32))
+
+
 def test_resampling_cdf_matches_float64_cumsum():
     """The pairwise-tree cdf against a float64 cumulative sum: O(log N) ulp."""
     rng = np.random.default_rng(3)
