@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 from jax import Array
 
+from jaxneedle import resampling
 from jaxneedle.geometry import fastmath, so3
 
 #: Clusters whose mean normals are closer than this are one mode (rad).
@@ -122,10 +123,7 @@ def split_modes(quats: Array, weights: Array) -> tuple[Array, Array, Array]:
 
 def weighted_estimate(positions: Array, quats: Array, log_weights: Array) -> Estimate:
     """Estimate from N weighted particles (normalised or not; -inf allowed)."""
-    lw = jnp.where(jnp.isnan(log_weights), -jnp.inf, log_weights)
-    lw_max = jnp.max(lw)
-    lw = jnp.where(jnp.isfinite(lw_max), lw - lw_max, jnp.zeros_like(lw))
-    weights = jnp.exp(lw)
+    weights = resampling.relative_weights(log_weights)
     in_dom, dom_weight, bimodal = split_modes(quats, weights)
     w = jnp.where(in_dom, weights, 0.0)
     w = w / jnp.maximum(jnp.sum(w), 1e-30)

@@ -38,10 +38,11 @@ def normalize(log_weights: Array) -> tuple[Array, Array]:
 
 def relative_weights(log_weights: Array) -> Array:
     """exp(log w - max log w): the weights scaled so the largest is 1 (one reduction,
-    where ``normalize`` needs two); all ones if every weight is -inf or NaN."""
+    where ``normalize`` needs two); all ones if every weight is -inf or NaN.  The select
+    comes before the ``exp``, so a dead cloud's gradient is zero, not NaN."""
     lw = sanitize(log_weights)
     lw_max = jnp.max(lw)
-    return jnp.where(jnp.isfinite(lw_max), jnp.exp(lw - lw_max), jnp.ones_like(lw))
+    return jnp.exp(jnp.where(jnp.isfinite(lw_max), lw - lw_max, jnp.zeros_like(lw)))
 
 
 def ess(log_weights: Array) -> Array:

@@ -180,6 +180,8 @@ def test_ess_and_relative_weights():
     assert float(resampling.ess(dead)) == 7.0
     assert float(resampling.ess(dead.at[0].set(jnp.nan))) == 7.0
     assert np.all(np.asarray(resampling.relative_weights(dead)) == 1.0)
+    grad = jax.grad(lambda lw: jnp.sum(resampling.relative_weights(lw)))(dead)
+    assert np.all(np.asarray(grad) == 0.0)  # zero, not NaN, for a dead cloud
 
 
 def test_first_argmax_matches_numpy_argmax():
