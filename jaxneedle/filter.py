@@ -298,7 +298,10 @@ def _reseed(
 
     n = config.num_particles
     n_new = max(1, min(n, int(round(config.reinit_fraction * n))))
-    prior, ok = initialise.prior_from_frame(frame, scene, params.obs.sigma_px)
+    # The proposal is built without derivatives (its Levenberg-Marquardt refinement would
+    # be differentiated through otherwise); gradients reach the re-seeded particles
+    # through their likelihoods, which set their weights.
+    prior, ok = initialise.prior_from_frame(*lax.stop_gradient((frame, scene, params.obs.sigma_px)))
     new_pos, new_quat = sample_prior(key, prior, n_new)
     new_ll, _ = particle_log_likelihoods(new_pos, new_quat, frame, scene, params.obs, config.model)
     new_ll = resampling.sanitize(new_ll)

@@ -71,19 +71,19 @@ def window_residuals(
 ) -> Array:
     """``frame_residuals`` over a window of K frames (leading axis K) whose first frame
     has the given pose; later poses follow the frames' actions (no process noise)."""
-    first = jax.tree_util.tree_map(lambda a: a[0], frames)
-    rest = jax.tree_util.tree_map(lambda a: a[1:], frames)
-    r0 = frame_residuals(position, rotation, first, scene, sigma_px, body)
+    # One scan over all K frames (the residuals written once: they are most of the
+    # compiled code); frame k's pose moves on by frame k+1's action.
+    next_action = jnp.concatenate([frames.action[1:], jnp.zeros_like(frames.action[:1])])
 
-    def next_frame(carry, frame):
+    def one_frame(carry, frame_and_next):
+        frame, action = frame_and_next
         b, rot = carry
-        b = b + frame.action[:3]
-        rot = so3.exp(frame.action[3:]) @ rot
-        return (b, rot), frame_residuals(b, rot, frame, scene, sigma_px, body)
+        r = frame_residuals(b, rot, frame, scene, sigma_px, body)
+        return (b + action[:3], so3.exp(action[3:]) @ rot), r
 
-    _, rs = lax.scan(next_frame, (position, rotation), rest)
+    _, rs = lax.scan(one_frame, (position, rotation), (frames, next_action))
     # In the pose's dtype (a float64 scene must not promote a float32 refinement).
-    return jnp.concatenate([r0, rs.ravel()]).astype(position.dtype)
+    return rs.ravel().astype(position.dtype)
 
 
 def refine_pose(
@@ -101,7 +101,7 @@ def refine_pose(
 
     Returns:
       (pose (6,), cost () = sum of squared whitened residuals, jacobian (R, 6) of the
-      residuals at the last linearisation point)
+      residuals at the linearisation point the last step was computed from)
     """
 
     def resid(delta, b, rot):
@@ -114,38 +114,38 @@ def refine_pose(
         return r, jac
 
     zero = jnp.zeros(6, pose.dtype)
-    b0, r0 = pose[:3], so3.exp(pose[3:])
     k, c, m = frames.body_valid.shape
     n_res = k * c * (4 + m)  # tail (2) + tip (2) + body (m) residuals per camera and frame
 
-    def lm_iteration(_, carry):
-        b, rot, lam, cost, _ = carry
-        r, jac = resid_and_jac(b, rot)
-        h = jac.T @ jac
-        g = jac.T @ r
+    # Each round linearises at the candidate (the residuals come with the Jacobian, so
+    # the residual code is compiled once) and keeps it if it lowers the cost.  Round 0
+    # is the start itself; the first step from it is always taken (cost +inf), as in a
+    # Gauss-Newton start.  Round i >= 1 is LM iteration i - 1.
+    def lm_round(i, carry):
+        b, rot, r_acc, jac_acc, lam, cost, b_c, rot_c, _ = carry
+        r, jac = resid_and_jac(b_c, rot_c)
+        c2 = jnp.sum(r**2)
+        start = i == 0
+        better = start | (c2 < cost)
+        jac_used = jac_acc  # the linearisation the last step came from
+        b, rot = jnp.where(better, b_c, b), jnp.where(better, rot_c, rot)
+        r_acc, jac_acc = jnp.where(better, r, r_acc), jnp.where(better, jac, jac_acc)
+        lam = jnp.where(start, lam, jnp.where(better, lam * 0.3, lam * 5.0))
+        cost = jnp.where(start, jnp.inf, jnp.where(better, c2, cost))
+        h = jac_acc.T @ jac_acc
+        g = jac_acc.T @ r_acc
         damp = lam * (jnp.diag(h) + 1e-12) + 1e-12
         delta = -jnp.linalg.solve(h + jnp.diag(damp), g)
         delta = jnp.where(jnp.all(jnp.isfinite(delta)), delta, zero)
-        b2, rot2 = b + delta[:3], so3.exp(delta[3:]) @ rot
-        c2 = jnp.sum(resid(zero, b2, rot2) ** 2)
-        better = c2 < cost
-        return (
-            jnp.where(better, b2, b),
-            jnp.where(better, rot2, rot),
-            jnp.where(better, lam * 0.3, lam * 5.0),
-            jnp.where(better, c2, cost),
-            jac,
-        )
+        b_c, rot_c = b + delta[:3], so3.exp(delta[3:]) @ rot
+        return b, rot, r_acc, jac_acc, lam, cost, b_c, rot_c, jac_used
 
-    # cost +inf: the first (lightly damped) Gauss-Newton step is always taken.
-    init = (
-        b0,
-        r0,
-        jnp.asarray(1e-3, pose.dtype),
-        jnp.asarray(jnp.inf, pose.dtype),
-        jnp.zeros((n_res, 6), pose.dtype),
-    )
-    b, rot, _, cost, jac = lax.fori_loop(0, iterations, lm_iteration, init)
+    b0, rot0 = pose[:3], so3.exp(pose[3:])
+    r_init = jnp.zeros(n_res, pose.dtype)
+    jac_init = jnp.zeros((n_res, 6), pose.dtype)
+    lam0, inf = jnp.asarray(1e-3, pose.dtype), jnp.asarray(jnp.inf, pose.dtype)
+    init = (b0, rot0, r_init, jac_init, lam0, inf, b0, rot0, jac_init)
+    b, rot, _, _, _, cost, _, _, jac = lax.fori_loop(0, iterations + 1, lm_round, init)
     pose_out = jnp.concatenate([b, so3.log(rot)])
     return pose_out, cost, jac
 

@@ -15,13 +15,24 @@ step before frame 0, so ``actions[0]`` moves it onto ``gt_pose[0]``.
 
 from __future__ import annotations
 
-import cv2
-import jax
-import numpy as np
-import pytest
-from hypothesis import HealthCheck, settings
+import os
 
-from jaxneedle.contract import Sequence
+# Compile for tests, not for speed: the suite is dominated by XLA:CPU compile time (each
+# test builds its own filter configuration), and on a 2-core machine with two test
+# workers splitting one module's code generation over threads and LLVM's expensive
+# passes cost more than they save.  The flags change how hard LLVM optimises the
+# machine code, not the HLO XLA builds; set XLA_FLAGS to override them.
+os.environ.setdefault(
+    "XLA_FLAGS", "--xla_cpu_parallel_codegen_split_count=1 --xla_llvm_disable_expensive_passes=true"
+)
+
+import cv2  # noqa: E402
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+from hypothesis import HealthCheck, settings  # noqa: E402
+
+from jaxneedle.contract import Sequence  # noqa: E402
 
 
 @pytest.fixture

@@ -590,3 +590,40 @@ def test_gradients_wrt_pose_match_finite_differences(x64):
         g_arc = np.asarray(arc_jac(jnp.asarray(pose), *args))
         assert np.all(np.isfinite(g_arc))
         np.testing.assert_allclose(g_arc, fd_arc, atol=1e-5 * np.max(np.abs(fd_arc)))
+
+
+def test_arc_distance_derivatives_at_the_tip_end_and_along_the_arc(x64):
+    """The custom JVP of ``arc_distance_px`` (derivative at the found angle, held fixed)
+    against central differences of the distance itself, forward and reverse mode: for
+    pixels whose closest arc point is inside the arc, and for pixels past the tip,
+    whose closest point is the tip end, which moves with ``arc_rad``."""
+    rng = np.random.default_rng(5)
+    pose = gradient_test_poses(rng)[3]
+    R_c = GRAD_T[:3, :3] @ cv2.Rodrigues(pose[3:])[0]
+    ctr_c = GRAD_T[:3, :3] @ pose[:3] + GRAD_T[:3, 3]
+    radius = np.array([GRAD_RADIUS])
+    inside = np_needle_px(GRAD_K[None], R_c[None], ctr_c[None], radius, [[0.5, 1.2, 2.0]])[0]
+    past_tip = np_needle_px(
+        GRAD_K[None], R_c[None], ctr_c[None], radius, [[GRAD_ARC + 0.25, GRAD_ARC + 0.4]]
+    )[0]
+    pixels = np.concatenate([inside + rng.uniform(-2.0, 2.0, inside.shape), past_tip])
+
+    def dist(x):  # x = (pose (6), arc, radius, pixels (10))
+        R = jnp.asarray(GRAD_T[:3, :3]) @ so3.exp(x[3:6])
+        ctr = jnp.asarray(GRAD_T[:3, :3]) @ x[:3] + jnp.asarray(GRAD_T[:3, 3])
+        return conic.arc_distance_px(R, ctr, x[7], x[6], jnp.asarray(GRAD_K), x[8:].reshape(-1, 2))
+
+    x = np.concatenate([pose, [GRAD_ARC, GRAD_RADIUS], pixels.ravel()])
+    fn = jax.jit(dist)
+    (fd,) = five_point_diff(lambda p: (np.asarray(fn(jnp.asarray(p))),), x, h=1e-7)
+    j_rev = np.asarray(jax.jit(jax.jacrev(dist))(jnp.asarray(x)))
+    j_fwd = np.asarray(jax.jit(jax.jacfwd(dist))(jnp.asarray(x)))
+    np.testing.assert_allclose(j_fwd, j_rev, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(j_rev, fd, atol=1e-5 * np.max(np.abs(fd)))
+    # Past the tip the distance grows as the arc shrinks; inside it does not depend on
+    # the arc's length.
+    assert np.all(j_rev[3:, 6] < -1.0)
+    np.testing.assert_allclose(j_rev[:3, 6], 0.0, atol=1e-9)
+    # With respect to its own pixel, a distance's gradient is a unit vector.
+    for k in range(5):
+        np.testing.assert_allclose(np.linalg.norm(j_rev[k, 8 + 2 * k : 10 + 2 * k]), 1.0, rtol=1e-6)

@@ -7,8 +7,10 @@ Formulas and pitfalls: ``shared/notes/geometry.md`` (adjugate form, robust scale
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
+import jax
 import jax.numpy as jnp
 from jax import Array
 
@@ -260,22 +262,80 @@ def arc_distance_px(
 
     Returns:
       () or (K,) distances in pixels (>= 0).
+
+    Derivatives (a custom JVP, so forward and reverse mode): the distance's derivative
+    at the found arc angle, with the angle held fixed.  The angle minimises the
+    distance, so its own derivative drops out (envelope theorem; exact at a converged
+    interior minimum, and at the ends, where the clamped angle is ``0`` or ``arc``, the
+    end's own motion is kept).  Differentiating through the search instead gave the
+    same numbers to the search's tolerance at several times the compile time (the
+    initialisation's Jacobians and every gradient of ``2pt+em-arc``).
     """
     single = px.ndim == 1
     pts = px[None] if single else px
+    dist = _arc_distance(
+        num_coarse,
+        gauss_newton_steps,
+        rotation_cam_needle,
+        center_cam_m,
+        radius_m,
+        arc_rad,
+        intrinsics,
+        pts,
+    )
+    return dist[0] if single else dist
+
+
+def _arc_point_px(rotation_cam_needle, center_cam_m, radius_m, intrinsics, phi):
+    """Pixels of the circle points at angles ``phi`` (any shape), written out
+    elementwise (no batched (3, 3) products under vmap):
+    ``p(phi) = r cos(phi) r1 + r sin(phi) r2 + t``."""
+    r1 = radius_m * rotation_cam_needle[:, 0]
+    r2 = radius_m * rotation_cam_needle[:, 1]
+    sin_phi, cos_phi = fastmath.sin_cos(phi)
+    p_cam = cos_phi[..., None] * r1 + sin_phi[..., None] * r2 + center_cam_m
+    return camera.project(p_cam, intrinsics)[0]
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0, 1))
+def _arc_distance(num_coarse, gauss_newton_steps, *arrays):
+    """(K,) distances; ``arrays``: rotation, centre, radius, arc, intrinsics, (K, 2) px."""
+    return _arc_search(num_coarse, gauss_newton_steps, *arrays)[0]
+
+
+@_arc_distance.defjvp
+def _arc_distance_jvp(num_coarse, gauss_newton_steps, primals, tangents):
+    dist, phi = _arc_search(num_coarse, gauss_newton_steps, *primals)
+    arc_rad = primals[3]
+    at_tip_end = phi >= arc_rad  # clamped there: the end itself moves with arc_rad
+
+    def at_fixed_angle(rotation_cam_needle, center_cam_m, radius_m, arc_rad, intrinsics, pts):
+        angle = jnp.where(at_tip_end, arc_rad, phi)
+        uv = _arc_point_px(rotation_cam_needle, center_cam_m, radius_m, intrinsics, angle)
+        return _safe_sqrt(jnp.sum((uv - pts) ** 2, axis=-1))
+
+    _, dist_dot = jax.jvp(at_fixed_angle, primals, tangents)
+    return dist, dist_dot
+
+
+def _arc_search(
+    num_coarse,
+    gauss_newton_steps,
+    rotation_cam_needle,
+    center_cam_m,
+    radius_m,
+    arc_rad,
+    intrinsics,
+    pts,
+):
+    """(K,) distances and the (K,) arc angles of the closest points found."""
     angles = jnp.linspace(0.0, 1.0, num_coarse) * arc_rad
 
-    # Circle points in the camera frame written out elementwise (no batched (3, 3)
-    # products under vmap): p(phi) = r cos(phi) r1 + r sin(phi) r2 + t.
     r1 = radius_m * rotation_cam_needle[:, 0]
     r2 = radius_m * rotation_cam_needle[:, 1]
 
-    def cam_point(phi):
-        sin_phi, cos_phi = fastmath.sin_cos(phi)
-        return cos_phi[..., None] * r1 + sin_phi[..., None] * r2 + center_cam_m
-
     def proj(phi):
-        return camera.project(cam_point(phi), intrinsics)[0]
+        return _arc_point_px(rotation_cam_needle, center_cam_m, radius_m, intrinsics, phi)
 
     samples = proj(angles)  # (S, 2)
     d2 = jnp.sum((pts[:, None, :] - samples[None]) ** 2, axis=-1)  # (K, S)
@@ -325,5 +385,6 @@ def arc_distance_px(
             better = cost[k] < dist2
             phi = jnp.where(better, cands[k], phi)
             dist2 = jnp.where(better, cost[k], dist2)
+    first_wins = dist2[:num_pts] <= dist2[num_pts:]
     dist = _safe_sqrt(jnp.minimum(dist2[:num_pts], dist2[num_pts:]))
-    return dist[0] if single else dist
+    return dist, jnp.where(first_wins, phi[:num_pts], phi[num_pts:])
