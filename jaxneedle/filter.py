@@ -535,6 +535,10 @@ def _where_batch(pred: Array, a, b):
     return jax.tree_util.tree_map(sel, a, b)
 
 
+#: Sequences re-seeded together by ``step_batch`` (see ``reseed_where_needed``).
+RESEED_CHUNK = 64
+
+
 def step_batch(
     states: FilterState,
     frames: Frame,
@@ -554,8 +558,14 @@ def step_batch(
         need = _needs_reseed(u, config)
 
         def reseed_where_needed(u_):
-            new = jax.vmap(lambda v, fr, sc: _apply_reseed(v, fr, sc, params, config))(
-                u_, frames, scenes
+            # In chunks of RESEED_CHUNK sequences: jaxlib 0.10's batched LAPACK kernels
+            # (the candidates' eigh, the LM solves) split large batches over the
+            # intra-op thread pool and can deadlock when two of them run at once on a
+            # small pool (seen on 2 cores above ~1000 matrices per call).
+            new = lax.map(
+                lambda a: _apply_reseed(*a, params, config),
+                (u_, frames, scenes),
+                batch_size=RESEED_CHUNK,
             )
             return _where_batch(need, new, u_)
 

@@ -13,7 +13,8 @@ differentiable, the estimate can be polished by maximising the log posterior dir
 * ``refine_track``: every frame of a ``TrackResult``, each from a window ending at (or
   centred on) it, the first pose's prior being the filter's prediction from the frame
   before the window (``m = a_s ∘ x̂_{s-1}``, ``P = P_{s-1} + diag(motion_std^2)``), so no
-  frame's information is counted twice.  All windows are refined at once (``vmap``).
+  frame's information is counted twice.  The windows are refined 256 at a time
+  (``vmap`` inside a ``lax.map``).
 
 Poses are parameterised as left perturbations of the starting poses,
 ``b = b0 + d_b``, ``R = exp(d_r) R0``, with ``d = L z`` whitened by the Cholesky factor
@@ -381,7 +382,9 @@ def _refine_track_impl(
         )
         return out[offset]
 
-    return jax.vmap(one)(jnp.arange(t_len))
+    # Windows in chunks: jaxlib 0.10's batched LAPACK kernels (the triangular solves
+    # here) can deadlock on a small thread pool for batches of ~1000 matrices.
+    return lax.map(one, jnp.arange(t_len), batch_size=256)
 
 
 _refine_track_jit = jax.jit(

@@ -78,7 +78,9 @@ def test_whitened_fit_error_is_chi_squared_with_five_dof(x64):
         res = res.at[4].set(ep.wrap_half_pi(res[4]))
         return jnp.sum((feats.whitening[0] @ res) ** 2), feats.ok[0]
 
-    chi2, ok = jax.jit(jax.vmap(one))(jnp.asarray(noisy))
+    # In chunks of 250 draws: one call over all 2000 hits jaxlib 0.10's batched-LAPACK
+    # deadlock on a 2-thread pool (two large batched triangular solves at once).
+    chi2, ok = jax.jit(lambda x: jax.lax.map(one, x, batch_size=250))(jnp.asarray(noisy))
     assert bool(jnp.all(ok))
     chi2 = np.asarray(chi2)
     assert abs(chi2.mean() - 5.0) < 4.0 * np.sqrt(10.0 / draws), chi2.mean()
