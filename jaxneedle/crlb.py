@@ -51,7 +51,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax import Array
+from jax import Array, lax
 
 from jaxneedle.contract import Sequence
 from jaxneedle.types import Frame, Scene
@@ -279,8 +279,12 @@ def motion_covariance(motion_std) -> np.ndarray:
 
 @jax.jit
 def _fisher_batch(poses, frames, scene, sigma, angles):
-    return jax.vmap(lambda p, f, a: fisher_information(p, f, scene, sigma, a))(
-        poses, frames, angles
+    # 256 frames at a time: each frame's Schur complement is a batched LAPACK solve,
+    # which jaxlib 0.10 can deadlock on for batches of ~1000 (README, Reliability).
+    return lax.map(
+        lambda a: fisher_information(a[0], a[1], scene, sigma, a[2]),
+        (poses, frames, angles),
+        batch_size=256,
     )
 
 

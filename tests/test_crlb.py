@@ -223,3 +223,23 @@ def test_bad_inputs_raise():
         crlb.posterior_crb(seq.gt_pose, seq, None, 1.0)
     with pytest.raises(ValueError, match="body_angle_rad"):
         crlb.posterior_crb(seq.gt_pose, seq, None, 1.0, (1e-5, 1e-4), body_angle_rad=np.zeros(3))
+
+
+def test_fisher_sequence_longer_than_one_chunk_matches_per_frame():
+    """300 frames: the Fisher informations are computed 256 frames at a time (a full
+    chunk and a remainder); each equals the frame computed on its own."""
+    sim = simulate("paper", motion="moving", num_frames=300, sigma_px=0.0, seed=2)
+    seq = sim.sequence
+    infos = crlb.fisher_sequence(seq.gt_pose, seq, None, SIGMA, sim.body_angle_rad)
+    assert infos.shape == (300, 6, 6) and np.all(np.isfinite(infos))
+    for t in (0, 255, 256, 299):
+        one = crlb.fisher_sequence(
+            seq.gt_pose[t : t + 1], _trim_to(seq, t), None, SIGMA, sim.body_angle_rad[t : t + 1]
+        )[0]
+        np.testing.assert_allclose(infos[t], one, rtol=1e-9, atol=1e-9 * np.abs(one).max())
+
+
+def _trim_to(seq, t):
+    """Frame t of a sequence as a one-frame sequence."""
+    fields = ("tail", "tail_valid", "tip", "tip_valid", "body", "body_valid", "actions", "gt_pose")
+    return seq._replace(**{f: getattr(seq, f)[t : t + 1] for f in fields})
