@@ -267,9 +267,10 @@ def arc_distance_px(
     at the found arc angle, with the angle held fixed.  The angle minimises the
     distance, so its own derivative drops out (envelope theorem; exact at a converged
     interior minimum, and at the ends, where the clamped angle is ``0`` or ``arc``, the
-    end's own motion is kept).  Differentiating through the search instead gave the
-    same numbers to the search's tolerance at several times the compile time (the
-    initialisation's Jacobians and every gradient of ``2pt+em-arc``).
+    end's own motion is kept).  Differentiating through the search instead gives the
+    same derivatives (both match central differences to 1e-5 relative in
+    ``tests/test_conic.py``) from about twice the compiled code (the initialisation's
+    window Jacobian: 27.6k against 12.5k lines of optimised HLO).
     """
     single = px.ndim == 1
     pts = px[None] if single else px
