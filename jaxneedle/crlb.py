@@ -51,8 +51,9 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax import Array, lax
+from jax import Array
 
+from jaxneedle.chunked import vmap_in_chunks
 from jaxneedle.contract import Sequence
 from jaxneedle.types import Frame, Scene
 
@@ -279,12 +280,9 @@ def motion_covariance(motion_std) -> np.ndarray:
 
 @jax.jit
 def _fisher_batch(poses, frames, scene, sigma, angles):
-    # 256 frames at a time: each frame's Schur complement is a batched LAPACK solve,
-    # which jaxlib 0.10 can deadlock on for batches of ~1000 (README, Reliability).
-    return lax.map(
-        lambda a: fisher_information(a[0], a[1], scene, sigma, a[2]),
-        (poses, frames, angles),
-        batch_size=256,
+    # 256 frames at a time (a batched LAPACK solve per frame; see jaxneedle.chunked).
+    return vmap_in_chunks(
+        lambda a: fisher_information(a[0], a[1], scene, sigma, a[2]), (poses, frames, angles), 256
     )
 
 

@@ -21,6 +21,7 @@ from jax.scipy.special import logsumexp
 
 from jaxneedle import estimate as estimate_lib
 from jaxneedle import motion, resampling
+from jaxneedle.chunked import vmap_in_chunks
 from jaxneedle.geometry import so3
 from jaxneedle.observations import presets
 from jaxneedle.observations.params import ObsParams
@@ -558,14 +559,10 @@ def step_batch(
         need = _needs_reseed(u, config)
 
         def reseed_where_needed(u_):
-            # In chunks of RESEED_CHUNK sequences: jaxlib 0.10's batched LAPACK kernels
-            # (the candidates' eigh, the LM solves) split large batches over the
-            # intra-op thread pool and can deadlock when two of them run at once on a
-            # small pool (seen on 2 cores above ~1000 matrices per call).
-            new = lax.map(
-                lambda a: _apply_reseed(*a, params, config),
-                (u_, frames, scenes),
-                batch_size=RESEED_CHUNK,
+            # RESEED_CHUNK sequences at a time (the candidates' eigh and LM solves are
+            # batched LAPACK calls; see jaxneedle.chunked).
+            new = vmap_in_chunks(
+                lambda a: _apply_reseed(*a, params, config), (u_, frames, scenes), RESEED_CHUNK
             )
             return _where_batch(need, new, u_)
 

@@ -13,7 +13,7 @@ differentiable, the estimate can be polished by maximising the log posterior dir
 * ``refine_track``: every frame of a ``TrackResult``, each from a window ending at (or
   centred on) it, the first pose's prior being the filter's prediction from the frame
   before the window (``m = a_s ∘ x̂_{s-1}``, ``P = P_{s-1} + diag(motion_std^2)``), so no
-  frame's information is counted twice.  The windows are refined 256 at a time
+  frame's information is counted twice.  The windows are refined at most 256 at a time
   (``vmap`` inside a ``lax.map``).
 
 Poses are parameterised as left perturbations of the starting poses,
@@ -36,6 +36,7 @@ import optax
 from jax import Array, lax
 
 from jaxneedle import api
+from jaxneedle.chunked import vmap_in_chunks
 from jaxneedle.contract import TrackResult
 from jaxneedle.geometry import so3
 from jaxneedle.observations import presets
@@ -382,9 +383,8 @@ def _refine_track_impl(
         )
         return out[offset]
 
-    # Windows in chunks: jaxlib 0.10's batched LAPACK kernels (the triangular solves
-    # here) can deadlock on a small thread pool for batches of ~1000 matrices.
-    return lax.map(one, jnp.arange(t_len), batch_size=256)
+    # 256 windows at a time (batched triangular solves; see jaxneedle.chunked).
+    return vmap_in_chunks(one, jnp.arange(t_len), 256)
 
 
 _refine_track_jit = jax.jit(

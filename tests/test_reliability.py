@@ -598,13 +598,11 @@ def test_frame_type_is_unchanged():
     assert pf.FilterState._fields[:5] == ("position", "quat", "log_weight", "key", "lost_frames")
 
 
-def test_run_batch_equals_vmap_of_run_through_a_reinitialisation(monkeypatch):
+def test_run_batch_equals_vmap_of_run_through_a_reinitialisation():
     """``filter.run_batch`` (re-seeding under one batch-level ``cond``) gives the values
     of ``vmap(filter.run)`` (re-seeding computed and selected per sequence), for a batch
     in which one sequence loses its track (a regrasp) and is re-initialised and one does
-    not, with a padded tail on the second.  The re-seeding runs one sequence per chunk
-    here (``RESEED_CHUNK``), so the chunked map is what is compared."""
-    monkeypatch.setattr(pf, "RESEED_CHUNK", 1)
+    not, with a padded tail on the second."""
     seqs = [
         _sim(FAULTS["jump"], seed=3, num_frames=32).sequence,
         _sim(seed=4, num_frames=32).sequence,
