@@ -14,7 +14,7 @@ differentiable, the estimate can be polished by maximising the log posterior dir
   centred on) it, the first pose's prior being the filter's prediction from the frame
   before the window (``m = a_s ∘ x̂_{s-1}``, ``P = P_{s-1} + diag(motion_std^2)``), so no
   frame's information is counted twice.  The windows are refined at most 256 at a time
-  (``vmap`` inside a ``lax.map``).
+  (``jaxneedle.chunked.vmap_in_chunks``: one ``vmap`` for shorter tracks).
 
 Poses are parameterised as left perturbations of the starting poses,
 ``b = b0 + d_b``, ``R = exp(d_r) R0``, with ``d = L z`` whitened by the Cholesky factor

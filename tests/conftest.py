@@ -20,8 +20,9 @@ import os
 # Compile for tests, not for speed: the suite is dominated by XLA:CPU compile time (each
 # test builds its own filter configuration), and on a 2-core machine with two test
 # workers splitting one module's code generation over threads and LLVM's expensive
-# passes cost more than they save.  The flags change how hard LLVM optimises the
-# machine code, not the HLO XLA builds; set XLA_FLAGS to override them.
+# passes cost more than they save.  The flags change how the machine code is generated
+# (one codegen thread, fewer LLVM passes), not the HLO XLA builds; set XLA_FLAGS to
+# override them.
 os.environ.setdefault(
     "XLA_FLAGS", "--xla_cpu_parallel_codegen_split_count=1 --xla_llvm_disable_expensive_passes=true"
 )
