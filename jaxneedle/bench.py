@@ -41,7 +41,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxneedle import api, contract, motion, prng, resampling
+from jaxneedle import api, contract, metrics, motion, prng, resampling
 from jaxneedle import estimate as estimate_lib
 from jaxneedle import filter as pf
 from jaxneedle.observations import presets as presets_lib
@@ -160,7 +160,7 @@ def bench_presets(
     num_particles: int = 5000,
     num_frames: int = 64,
     repeats: int = 5,
-    online_frames: int = 100,
+    online_frames: int = 200,
 ) -> dict:
     """Offline ``track`` and online ``Tracker.update`` per preset (paper stereo scene).
 
@@ -169,7 +169,8 @@ def bench_presets(
     executables that call added (``api.compile_count()``) and ``recompiles`` how many
     the warm calls added (0).  Online: the first update (which compiles) is reported
     apart; p50 / p99 are over the remaining updates, each one frame end to end (host
-    input validation, the compiled step, the device-to-host copy of the estimate).
+    input validation, the compiled step, the device-to-host copy of the estimate), on
+    a separate simulation of ``online_frames + 1`` frames of the same scene.
     """
     rows = []
     for name in models:
@@ -199,33 +200,46 @@ def bench_presets(
             "recompiles": api.compile_count() - before - compiles,
         }
         if not model.needs_images:
-            row.update(_online_latency(seq, name, num_particles, online_frames))
+            row.update(_online_latency(name, num_particles, online_frames))
         rows.append(row)
     return {"environment": environment(), "rows": rows}
 
 
-def _online_latency(seq, model: str, num_particles: int, num_frames: int) -> dict:
+def _online_latency(model: str, num_particles: int, num_frames: int) -> dict:
+    """``Tracker.update`` latency over one coherent sequence of ``num_frames + 1``
+    frames (its own simulation, so the loop never jumps back to the first frame and
+    the tracker measured is a tracker that tracks: the row carries its median error and
+    how many frames were resampled, inconsistent or re-seeded)."""
+    seq = _paper_sequence(num_frames + 1)
     tracker = api.Tracker(seq, model=model, num_particles=num_particles, init_pose=seq.init_pose)
-    latencies = []
+    latencies, poses, statuses = [], [], []
     first = None
-    for i in range(num_frames + 1):
-        t = i % seq.num_frames
+    for t in range(seq.num_frames):
         detections = contract.frame_detections(seq, t)
         action = seq.actions[t] if seq.actions is not None else None
         start = time.perf_counter()
-        tracker.update(detections, action)
+        est = tracker.update(detections, action)
         elapsed = time.perf_counter() - start
+        poses.append(est.pose)
+        statuses.append(est.status)
         if first is None:
             first = elapsed
         else:
             latencies.append(elapsed)
     p50 = float(np.percentile(latencies, 50))
+    statuses = np.asarray(statuses)
+    errors = metrics.pose_errors(np.stack(poses), seq.gt_pose)
     return {
         "online_first_update_s": first,
         "online_p50_ms": p50 * 1e3,
         "online_p99_ms": float(np.percentile(latencies, 99)) * 1e3,
         "online_budget_ratio": PAPER_BUDGET_S / p50,
         "online_updates": len(latencies),
+        "online_median_error_mm": float(np.median(errors["position_mm"])),
+        "online_median_error_deg": float(np.median(errors["rotation_deg"])),
+        "online_resampled_frames": int(np.sum((statuses & pf.STATUS_RESAMPLED) != 0)),
+        "online_inconsistent_frames": int(np.sum((statuses & pf.STATUS_INCONSISTENT) != 0)),
+        "online_reinitialised_frames": int(np.sum((statuses & pf.STATUS_REINITIALISED) != 0)),
     }
 
 
@@ -553,6 +567,8 @@ _COLUMNS = {
         ("online_p50_ms", "online p50 ms", "{:.3f}"),
         ("online_p99_ms", "online p99 ms", "{:.3f}"),
         ("online_budget_ratio", "x budget", "{:.0f}"),
+        ("online_median_error_mm", "online err mm", "{:.2f}"),
+        ("online_reinitialised_frames", "online re-seeds", "{}"),
         ("compile_s", "compile s", "{:.1f}"),
         ("compiles", "compiles", "{}"),
         ("recompiles", "recompiles", "{}"),

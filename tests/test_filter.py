@@ -208,11 +208,12 @@ def test_tracker_update_does_not_retrace():
     seq = sim.sequence
     tracker = jn.Tracker(seq, num_particles=64, init_pose=seq.init_pose)
     tracker.update(contract.frame_detections(seq, 0), seq.actions[0])
-    size = api._step._cache_size()
+    size = api._online_step._cache_size()
+    assert size >= 1
     for t in range(1, 6):
         est = tracker.update(contract.frame_detections(seq, t), seq.actions[t])
         assert np.all(np.isfinite(est.pose))
-    assert api._step._cache_size() == size
+    assert api._online_step._cache_size() == size
 
 
 def test_tracker_online_equals_offline_track():
@@ -225,6 +226,29 @@ def test_tracker_online_equals_offline_track():
     online = [tracker.update(contract.frame_detections(seq, t), seq.actions[t]) for t in range(12)]
     np.testing.assert_allclose(np.stack([e.pose for e in online]), offline.pose, atol=1e-6)
     np.testing.assert_allclose(np.stack([e.ess for e in online]), offline.ess, rtol=1e-5)
+
+
+def test_tracker_estimate_unpacks_every_step_info_field():
+    """The online step packs ``StepInfo`` into one vector; the Estimate it unpacks
+    equals the fields of ``filter.step`` run on the same state and frame."""
+    sim = simulate(scene="paper", motion="moving", num_frames=4, seed=3, include_init_pose=True)
+    seq = sim.sequence
+    tracker = jn.Tracker(seq, num_particles=64, seed=2, init_pose=seq.init_pose)
+    for t in range(3):
+        tracker.update(contract.frame_detections(seq, t), seq.actions[t])
+    state = tracker.state  # a copy: the update below reuses the tracker's buffers
+    _, _, frame = tracker._frame(contract.frame_detections(seq, 3), seq.actions[3])
+    _, info = api._step(state, frame, tracker._scene, tracker._opts.params, tracker._opts.config)
+    est = tracker.update(contract.frame_detections(seq, 3), seq.actions[3])
+    np.testing.assert_array_equal(est.pose, np.asarray(info.pose, np.float64))
+    np.testing.assert_array_equal(est.pose_cov, np.asarray(info.pose_cov, np.float64))
+    assert est.pose.shape == (6,) and est.pose_cov.shape == (6, 6)
+    assert est.ess == float(info.ess) and est.mode_weight == float(info.mode_weight)
+    assert est.log_evidence == float(info.log_evidence)
+    assert est.resampled is bool(info.resampled) and est.status == int(info.status)
+    assert isinstance(est.status, int) and isinstance(est.resampled, bool)
+    # the copy handed out before the update is still readable
+    assert np.all(np.isfinite(np.asarray(state.position)))
 
 
 def test_tracker_rejects_bad_detections_and_treats_nan_as_missing():
