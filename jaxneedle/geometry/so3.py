@@ -181,11 +181,14 @@ def markley_mean(quats: Array, weights: Array) -> Array:
     # The start must not be orthogonal to the dominant eigenvector: use the column of M
     # along the start (M start has a component v1 (v1 . start) lambda_1, and the start is
     # a cloud member, so v1 . start = 0 only for a cloud with no mean).
-    v = m @ start
+    # The 4x4 products as broadcast multiply-and-sum, not ``@``: under ``vmap`` over
+    # sequences a ``@`` is a batched dot of tiny matrices, about 1.4 us per product on
+    # XLA:CPU, and these are reductions over the short axis (about 6x faster at B=1024).
+    v = jnp.sum(m * start[None, :], axis=1)
     p = m / jnp.maximum(jnp.trace(m), 1e-30)
     for _ in range(MARKLEY_SQUARINGS):
-        p = p @ p
+        p = jnp.sum(p[:, :, None] * p[None, :, :], axis=1)
         p = p / jnp.maximum(jnp.trace(p), 1e-30)
-    q = p @ v
+    q = jnp.sum(p * v[None, :], axis=1)
     q = jnp.where(q[0] < 0.0, -q, q)
     return quat_normalize(q)
