@@ -629,12 +629,23 @@ def run_batch(
     frames_t = jax.tree_util.tree_map(lambda a: jnp.swapaxes(a, 0, 1), frames)
     states = _complete(states)
 
-    def body(carry, xs):
-        frame, m = xs
-        new, info = step_batch(carry, frame, scenes, params, config)
-        new = _where_batch(m, new, carry)
+    def real(c, f, m):
+        new, info = step_batch(c, f, scenes, params, config)
+        new = _where_batch(m, new, c)
         info = _where_batch(m, info, jax.tree_util.tree_map(jnp.zeros_like, info))
         return new, info
+
+    def skip(c, f, m):
+        info = jax.vmap(lambda s: empty_info(s.position.dtype))(c)
+        return c, info
+
+    def body(carry, xs):
+        # A frame where every sequence is padding is skipped.  The cond also makes XLA
+        # materialise this frame's slice of the stacked frames: fused into the particle
+        # loops instead, the per-element dynamic slice made a batched step 1.3-1.7x
+        # slower than the same step called on an unstacked frame.
+        frame, m = xs
+        return lax.cond(jnp.any(m), real, skip, carry, frame, m)
 
     final, infos = lax.scan(body, states, (frames_t, masks.T))
     return final, jax.tree_util.tree_map(lambda a: jnp.swapaxes(a, 0, 1), infos)

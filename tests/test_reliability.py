@@ -637,3 +637,42 @@ def test_run_batch_equals_vmap_of_run_through_a_reinitialisation():
         np.asarray(got_state.position), np.asarray(want_state.position), atol=1e-6
     )
     assert np.all(np.asarray(got.pose)[1, 28:] == 0.0)  # padding: zero info
+
+
+def test_run_batch_skips_frames_where_every_sequence_is_padding():
+    """Frames masked out for the whole batch take ``run_batch``'s skip branch: the final
+    states (PRNG keys included) equal those of the run without those frames, bit for
+    bit, and their info is zero."""
+    seqs = [_sim(seed=s, num_frames=16).sequence for s in (5, 6)]
+    opts = api.make_options(2, "2pt+em", 64)
+    states, frames, scenes = [], [], []
+    for b, seq in enumerate(seqs):
+        scene = api.scene_from_sequence(seq)
+        fr = api.frames_from_sequence(seq)
+        states.append(
+            pf.init(jax.random.key(b), api.initial_prior(seq, scene, fr, opts), opts.config)
+        )
+        frames.append(fr)
+        scenes.append(scene)
+
+    def stack(xs):
+        return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *xs)
+
+    states, frames, scenes = stack(states), stack(frames), stack(scenes)
+    cfg, params = opts.config, opts.params
+    run = jax.jit(lambda s, f, sc, m: pf.run_batch(s, f, sc, params, cfg, m))
+    masks = jnp.ones((2, 16), bool).at[:, 12:].set(False).at[0, 5].set(False)
+    got_state, got = run(states, frames, scenes, masks)
+    head = jax.tree_util.tree_map(lambda a: a[:, :12], frames)
+    want_state, want = run(states, head, scenes, masks[:, :12])
+    for field in ("position", "quat", "log_weight", "lost_frames", "jitter_cov"):
+        np.testing.assert_array_equal(
+            np.asarray(getattr(got_state, field)), np.asarray(getattr(want_state, field))
+        )
+    np.testing.assert_array_equal(
+        np.asarray(jax.random.key_data(got_state.key)),
+        np.asarray(jax.random.key_data(want_state.key)),
+    )
+    np.testing.assert_array_equal(np.asarray(got.pose)[:, :12], np.asarray(want.pose))
+    assert np.all(np.asarray(got.pose)[:, 12:] == 0.0) and np.all(np.asarray(got.ess)[:, 12:] == 0)
+    assert np.all(np.asarray(got.pose)[0, 5] == 0.0) and np.any(np.asarray(got.pose)[1, 5] != 0.0)
