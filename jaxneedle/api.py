@@ -569,8 +569,8 @@ def _online_step_impl(state, frame, scene, params, config):
     dtype = info.pose.dtype
     packed = jnp.concatenate(
         [
-            info.pose.astype(dtype),
-            info.pose_cov.reshape(36).astype(dtype),
+            info.pose,
+            info.pose_cov.reshape(36),
             jnp.stack(
                 [info.ess, info.log_evidence, info.mode_weight, info.resampled, info.status]
             ).astype(dtype),

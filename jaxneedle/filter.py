@@ -629,15 +629,16 @@ def run_batch(
     frames_t = jax.tree_util.tree_map(lambda a: jnp.swapaxes(a, 0, 1), frames)
     states = _complete(states)
 
+    zero_info = jax.tree_util.tree_map(
+        lambda a: jnp.broadcast_to(a, (b,) + a.shape), empty_info(states.position.dtype)
+    )
+
     def real(c, f, m):
         new, info = step_batch(c, f, scenes, params, config)
-        new = _where_batch(m, new, c)
-        info = _where_batch(m, info, jax.tree_util.tree_map(jnp.zeros_like, info))
-        return new, info
+        return _where_batch(m, new, c), _where_batch(m, info, zero_info)
 
     def skip(c, f, m):
-        info = jax.vmap(lambda s: empty_info(s.position.dtype))(c)
-        return c, info
+        return c, zero_info
 
     def body(carry, xs):
         # A frame where every sequence is padding is skipped.  The cond also makes XLA
