@@ -250,12 +250,25 @@ def reference_log_likelihood(
         if model.tip_as_body:
             body_valid = jnp.concatenate([body_valid, frame.tip_valid[:, None]], axis=1)
         if model.body == "fps":
-            body_peak = point_peak
+            from jaxneedle.observations import fps
+
+            # (C, M): the ranks of the valid points, 1..m, do not depend on their order.
+            std = fps.reference_body_std_px(
+                frame.tail_px,
+                frame.tail_valid,
+                frame.tip_px,
+                frame.tip_valid,
+                body_valid,
+                sigma,
+                scene.arc_rad,
+            )
+            body_peak = -densities.LOG_2PI - 2.0 * jnp.log(std)
         else:
             body_peak = -0.5 * densities.LOG_2PI - jnp.log(sigma)
             if model.robust:
                 body_peak = densities.with_outliers(body_peak, obs.outlier_prob, -log_len)
-        ref += jnp.sum(jnp.where(body_valid, body_peak[:, None], 0.0))
+            body_peak = body_peak[:, None]
+        ref += jnp.sum(jnp.where(body_valid, body_peak, 0.0))
     return ref
 
 

@@ -111,3 +111,145 @@ def test_fps_orders_body_points_from_the_tail_and_spaces_the_valid_ones():
     # Without a tail the detector's order is kept.
     px2, _ = fps.order_along_arc(body, valid, tail, jnp.asarray([False, True]))
     np.testing.assert_array_equal(np.asarray(px2[0]), np.asarray(body[0]))
+
+
+def test_fps_registration_std_is_the_uniform_order_statistics_spread():
+    """Monte Carlo: m points uniform on the arc, sorted; the j-th has mean j/(m+1) arc
+    (the registered slot) and the std ``registration_std_rad`` gives, within 5 standard
+    errors (the std's standard error is about std / sqrt(2 n))."""
+    from jaxneedle.observations import fps
+
+    rng = np.random.default_rng(1)
+    arc, draws = 3.0, 20000
+    for m in (1, 2, 3, 5):
+        valid = jnp.asarray([[True] * m + [False]])
+        slots = np.asarray(fps.registered_angles(valid, arc))[0, :m]
+        std = np.asarray(fps.registration_std_rad(valid, arc))[0, :m]
+        angles = np.sort(rng.uniform(0.0, arc, (draws, m)), axis=1)
+        np.testing.assert_array_less(np.abs(angles.mean(0) - slots), 5 * std / np.sqrt(draws))
+        np.testing.assert_array_less(np.abs(angles.std(0) - std), 5 * std / np.sqrt(2 * draws))
+
+
+def _fps_scene_and_pose(tilt_rad: float):
+    from conftest import look_at_extrinsics
+
+    from jaxneedle.types import Scene
+
+    # No skew: cv2.projectPoints ignores K[0, 1].
+    K = np.array([[500.0, 0.0, 320.0], [0.0, 510.0, 240.0], [0.0, 0.0, 1.0]])
+    exts = [look_at_extrinsics(np.array([x, 0.0, -0.15]), np.zeros(3)) for x in (-0.004, 0.004)]
+    scene = Scene(
+        intrinsics=jnp.asarray(np.stack([K, K])),
+        extrinsics=jnp.asarray(np.stack(exts)),
+        image_size=jnp.asarray([[640.0, 480.0]] * 2),
+        radius_m=jnp.asarray(0.012),
+        arc_rad=jnp.asarray(3.0 * np.pi / 4.0),
+    )
+    position = np.array([0.002, -0.001, 0.0])
+    rotvec = np.array([tilt_rad, 0.3 * tilt_rad, 0.4])
+    return scene, K, exts, position, rotvec
+
+
+def test_fps_body_log_likelihood_matches_a_float64_opencv_reference(x64):
+    """The FPS body term against an independent float64 evaluation: slot pixels by
+    cv2.projectPoints, their angle derivatives by central differences of it."""
+    import cv2
+    from conftest import needle_points, rotvec_to_matrix
+
+    from jaxneedle.observations import default_obs_params, fps
+    from jaxneedle.observations.view import needle_view
+
+    scene, K, exts, position, rotvec = _fps_scene_and_pose(0.7)
+    R = rotvec_to_matrix(rotvec)
+    arc, radius = float(scene.arc_rad), float(scene.radius_m)
+    rng = np.random.default_rng(2)
+    body_valid = np.array([[True, True, True], [True, False, True]])
+    body_px = rng.uniform(100.0, 400.0, (2, 3, 2))
+    params = default_obs_params(2, (0.8, 1.3), dtype=jnp.float64)
+
+    def pixels(c, angles):
+        pts = needle_points(radius, np.asarray(angles)) @ R.T + position
+        T = exts[c]
+        out, _ = cv2.projectPoints(pts, cv2.Rodrigues(T[:3, :3])[0], T[:3, 3], K, None)
+        return out.reshape(-1, 2)
+
+    want = 0.0
+    for c in range(2):
+        m = int(body_valid[c].sum())
+        j = np.arange(1, m + 1)
+        slots = j / (m + 1) * arc
+        spread = arc * np.sqrt(j * (m + 1 - j) / ((m + 1) ** 2 * (m + 2)))
+        h = 1e-6
+        d_px = (pixels(c, slots + h) - pixels(c, slots - h)) / (2 * h)
+        var = (0.8, 1.3)[c] ** 2 + spread**2 * np.sum(d_px**2, axis=1)
+        r = body_px[c][body_valid[c]] - pixels(c, slots)
+        want += np.sum(-0.5 * np.sum(r**2, axis=1) / var - np.log(2 * np.pi) - np.log(var))
+
+    view = needle_view(jnp.asarray(position), jnp.asarray(R), scene)
+    got = fps.fps_body_log_likelihood(
+        view, jnp.asarray(body_px), jnp.asarray(body_valid), scene, params
+    )
+    np.testing.assert_allclose(float(got), want, rtol=1e-9)
+
+
+def test_fps_reference_is_the_peak_for_a_needle_facing_the_camera(x64):
+    """Facing the camera, |d pixel / d angle| is the image radius everywhere and the
+    tail-tip chord gives it exactly: body detections on their slots then score the
+    track-loss reference's body peak, no more and no less."""
+    from jaxneedle.observations import default_obs_params, fps
+    from jaxneedle.observations.view import needle_view
+    from jaxneedle.types import Scene
+
+    K = np.array([[500.0, 0.0, 320.0], [0.0, 500.0, 240.0], [0.0, 0.0, 1.0]])
+    scene = Scene(
+        intrinsics=jnp.asarray(K[None]),
+        extrinsics=jnp.asarray(np.eye(4)[None]),
+        image_size=jnp.asarray([[640.0, 480.0]]),
+        radius_m=jnp.asarray(0.012),
+        arc_rad=jnp.asarray(3.0 * np.pi / 4.0),
+    )
+    view = needle_view(jnp.asarray([0.003, 0.001, 0.15]), jnp.eye(3), scene)
+    valid = jnp.asarray([[True, True, True]])
+    angles = fps.registered_angles(valid, scene.arc_rad)
+    slots_px, d_px = fps.slot_pixels(
+        view.rotation_cam[0], view.center_cam[0], scene.intrinsics[0], scene.radius_m, angles[0]
+    )
+    np.testing.assert_allclose(np.linalg.norm(d_px, axis=1), 500.0 * 0.012 / 0.15, rtol=1e-12)
+    params = default_obs_params(1, 0.7, dtype=jnp.float64)
+    got = fps.fps_body_log_likelihood(view, slots_px[None], valid, scene, params)
+    std = fps.reference_body_std_px(
+        view.tail_px,
+        jnp.asarray([True]),
+        view.tip_px,
+        jnp.asarray([True]),
+        valid,
+        params.sigma_px,
+        scene.arc_rad,
+    )
+    np.testing.assert_allclose(float(got), float(jnp.sum(-np.log(2 * np.pi) - 2 * jnp.log(std))))
+    # Without the tip the reference falls back to the pixel noise alone (an upper bound).
+    std_no_tip = fps.reference_body_std_px(
+        view.tail_px,
+        jnp.asarray([True]),
+        view.tip_px,
+        jnp.asarray([False]),
+        valid,
+        params.sigma_px,
+        scene.arc_rad,
+    )
+    np.testing.assert_allclose(np.asarray(std_no_tip), 0.7)
+
+
+def test_fps_tracking_does_not_lock_onto_the_registered_slots():
+    """Paper scene, body points anywhere on the arc: trusting the slots to the pixel
+    noise put the filter on a wrong pose 20-90 deg off in half the trials; with the
+    registration spread in the variance every trial ends within 20 deg."""
+    import jaxneedle
+    from jaxneedle.experiments import pose_errors
+
+    final = []
+    for seed in range(4):
+        sim = jaxneedle.simulate("paper", motion="static", num_frames=20, sigma_px=1.0, seed=seed)
+        res = jaxneedle.track(sim.sequence, model="fps", num_particles=1000, seed=seed)
+        final.append(pose_errors(res.pose, sim.sequence.gt_pose)["rotation_deg"][-1])
+    assert max(final) < 20.0, final

@@ -5,9 +5,20 @@ to ``arc`` and the k-th of a camera's m valid body points, counted from the tail
 ``(k + 1) / (m + 1) * arc``; each is then a Gaussian point observation.  A detector
 reports body points in no particular order, so they are first put in order along the
 needle by their image distance from the tail (``order_along_arc``; the chord from the
-tail grows monotonically with the arc angle up to a half circle).  The registration is
-still wrong wherever the detector puts a body point away from its evenly spaced slot,
-which is the weakness the paper points out.
+tail grows monotonically with the arc angle up to a half circle).
+
+The registration is wrong wherever the detector puts a body point away from its evenly
+spaced slot, which is the weakness the paper points out.  The model says how wrong: for
+body points anywhere on the arc (independent, uniform), the j-th from the tail of m lies
+at ``arc`` times a Beta(j, m + 1 - j) variable, whose mean is the slot and whose std is
+``registration_std_rad``.  Propagated through the particle's projection, that spread
+adds ``(std * |d pixel / d angle|)^2`` to the pixel variance of each body point
+(isotropic: the registration error is treated as extra detector noise).  Without it the
+body points would be trusted to ``sigma_px`` while their slots are off by a good part of
+the arc (about 15 px in the paper scene): the filter then locks onto whichever wrong
+pose matches the slots (3-6 of 10 trials in every Table I cell, 34-51 deg off).  Keeping
+the spread along the arc only (``sigma^2 I + std^2 J J^T``) is no better: its
+linearisation fails for offsets that large on a curved arc.
 """
 
 from __future__ import annotations
@@ -39,24 +50,87 @@ def order_along_arc(
     )
 
 
+def _rank_and_count(body_valid: Array, dtype) -> tuple[Array, Array]:
+    """(C, M) 1-based rank of each valid point among its camera's valid points, and
+    (C, 1) their count m, in ``dtype`` (invalid slots get a rank >= 1)."""
+    rank = jnp.maximum(jnp.cumsum(body_valid, axis=1), 1).astype(dtype)
+    count = jnp.sum(body_valid, axis=1, keepdims=True).astype(dtype)
+    return rank, count
+
+
+def _dtype(arc_rad) -> jnp.dtype:
+    return jnp.result_type(jnp.asarray(arc_rad).dtype, jnp.float32)
+
+
 def registered_angles(body_valid: Array, arc_rad: Array) -> Array:
     """(C, M) predefined needle angles: ``(k + 1) / (m + 1) * arc`` for the k-th of a
     camera's m valid body points (invalid slots get a finite, unused angle)."""
-    rank = jnp.cumsum(body_valid, axis=1) - 1.0
-    count = jnp.sum(body_valid, axis=1, keepdims=True)
-    return (jnp.maximum(rank, 0.0) + 1.0) / (count + 1.0) * arc_rad
+    rank, count = _rank_and_count(body_valid, _dtype(arc_rad))
+    return rank / (count + 1.0) * arc_rad
+
+
+def registration_std_rad(body_valid: Array, arc_rad: Array) -> Array:
+    """(C, M) std (rad) of a body point's true needle angle about its registered slot,
+    for m points independent and uniform on the arc: the j-th from the tail is ``arc``
+    times a Beta(j, m + 1 - j) variable, std ``arc sqrt(j (m + 1 - j) / ((m + 1)^2
+    (m + 2)))``."""
+    j, m = _rank_and_count(body_valid, _dtype(arc_rad))
+    var = j * jnp.maximum(m + 1.0 - j, 0.0) / ((m + 1.0) ** 2 * (m + 2.0))
+    return arc_rad * jnp.sqrt(var)
+
+
+def slot_pixels(
+    rotation_cam: Array, center_cam: Array, intrinsics: Array, radius_m: Array, angles: Array
+) -> tuple[Array, Array]:
+    """Pixels (M, 2) of the needle points at ``angles`` (M,) in one camera, and their
+    derivatives with respect to the angle (M, 2) (px / rad)."""
+    pts = needle_points(radius_m, angles) @ rotation_cam.T + center_cam
+    px, _ = camera.project(pts, intrinsics)
+    zero = jnp.zeros_like(angles)
+    tangent = radius_m * jnp.stack([-jnp.sin(angles), jnp.cos(angles), zero], axis=-1)
+    t_cam = tangent @ rotation_cam.T
+    z = pts[:, 2]
+    z_safe = jnp.where(z > camera.MIN_DEPTH_M, z, 1.0)
+    dx = (t_cam[:, 0] - pts[:, 0] / z_safe * t_cam[:, 2]) / z_safe
+    dy = (t_cam[:, 1] - pts[:, 1] / z_safe * t_cam[:, 2]) / z_safe
+    k = intrinsics
+    return px, jnp.stack([k[0, 0] * dx + k[0, 1] * dy, k[1, 1] * dy], axis=-1)
 
 
 def fps_body_log_likelihood(
     view: NeedleView, body_px: Array, body_valid: Array, scene: Scene, params: ObsParams
 ) -> Array:
-    """Gaussian point terms of body points ALREADY in arc order (``order_along_arc``)."""
+    """Gaussian point terms of body points ALREADY in arc order (``order_along_arc``),
+    each with variance ``sigma^2 + (registration std * |d pixel / d angle|)^2``."""
     angles = registered_angles(body_valid, scene.arc_rad)  # (C, M)
+    spread = registration_std_rad(body_valid, scene.arc_rad)  # (C, M)
 
     def one_camera(rot, ctr, k, ang):
-        pts_n = needle_points(scene.radius_m, ang)  # (M, 3)
-        return camera.project(pts_n @ rot.T + ctr, k)[0]
+        return slot_pixels(rot, ctr, k, scene.radius_m, ang)
 
-    pred = jax.vmap(one_camera)(view.rotation_cam, view.center_cam, scene.intrinsics, angles)
-    ll = densities.gaussian_2d(body_px - pred, params.sigma_px[:, None])
+    pred, d_px = jax.vmap(one_camera)(view.rotation_cam, view.center_cam, scene.intrinsics, angles)
+    var = params.sigma_px[:, None] ** 2 + spread**2 * jnp.sum(d_px**2, axis=-1)
+    ll = densities.gaussian_2d_var(body_px - pred, var)
     return jnp.sum(jnp.where(body_valid, ll, 0.0))
+
+
+def reference_body_std_px(
+    tail_px: Array,
+    tail_valid: Array,
+    tip_px: Array,
+    tip_valid: Array,
+    body_valid: Array,
+    sigma_px: Array,
+    arc_rad: Array,
+) -> Array:
+    """(C, M) body-point std of a frame's zero-residual reference (the filter's
+    track-loss test): the pixel noise plus the registration spread at the radius the
+    tail-tip chord implies, ``|tip - tail| / (2 sin(arc / 2))`` px per rad (exact for a
+    needle facing the camera; a tilted needle's spread is smaller, which makes the
+    reference a little lower).  A camera without both ends uses the pixel noise alone,
+    an upper bound of the density."""
+    chord = jnp.sqrt(jnp.sum((tip_px - tail_px) ** 2, axis=-1))
+    both = tail_valid & tip_valid
+    radius_px = jnp.where(both, chord / (2.0 * jnp.sin(0.5 * arc_rad)), 0.0)
+    spread_px = registration_std_rad(body_valid, arc_rad) * radius_px[:, None]
+    return jnp.sqrt(sigma_px[:, None] ** 2 + spread_px**2)
