@@ -355,8 +355,9 @@ def bench_batched(
 
     B sequences (``distinct_sequences`` simulated ones, repeated) are stacked and run
     through ``filter.run_batch`` under ``jit`` -- exactly ``track_batch``'s compiled
-    chunk; the host-side preparation is left out.  Under ``vmap`` ``lax.cond`` becomes a
-    select, so resampling is computed every frame.
+    chunk; the host-side preparation is left out.  For B > 1, under ``vmap``,
+    ``lax.cond`` becomes a select, so resampling is computed every frame; B = 1 runs
+    ``filter.run`` itself, which resamples only when the ESS drops.
     """
     seqs = [_paper_sequence(num_frames, seed=s) for s in range(distinct_sequences)]
     rows = []

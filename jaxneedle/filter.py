@@ -621,6 +621,10 @@ def run(
     return lax.scan(body, state, (frames, mask))
 
 
+def _first(tree):
+    return jax.tree_util.tree_map(lambda a: a[0], tree)
+
+
 def run_batch(
     states: FilterState,
     frames: Frame,
@@ -639,8 +643,13 @@ def run_batch(
     b, t = frames.action.shape[:2]
     if masks is None:
         masks = jnp.ones((b, t), bool)
-    frames_t = jax.tree_util.tree_map(lambda a: jnp.swapaxes(a, 0, 1), frames)
     states = _complete(states)
+    if b == 1:
+        # One sequence: ``run`` itself.  Same numbers (the PRNG streams do not depend on
+        # vmap); a step vmapped over a batch of one compiles to slower loops.
+        final, infos = run(*_first((states, frames, scenes)), params, config, masks[0])
+        return jax.tree_util.tree_map(lambda a: a[None], (final, infos))
+    frames_t = jax.tree_util.tree_map(lambda a: jnp.swapaxes(a, 0, 1), frames)
 
     zero_info = jax.tree_util.tree_map(
         lambda a: jnp.broadcast_to(a, (b,) + a.shape), empty_info(states.position.dtype)

@@ -676,3 +676,24 @@ def test_run_batch_skips_frames_where_every_sequence_is_padding():
     np.testing.assert_array_equal(np.asarray(got.pose)[:, :12], np.asarray(want.pose))
     assert np.all(np.asarray(got.pose)[:, 12:] == 0.0) and np.all(np.asarray(got.ess)[:, 12:] == 0)
     assert np.all(np.asarray(got.pose)[0, 5] == 0.0) and np.any(np.asarray(got.pose)[1, 5] != 0.0)
+
+
+def test_run_batch_of_one_sequence_equals_run():
+    """A batch of one takes ``run`` itself: the same poses and final state as ``run``
+    on the unbatched sequence (padding included), with the batch axis kept."""
+    seq = _sim(seed=7, num_frames=12).sequence
+    opts = api.make_options(2, "2pt+em", 64)
+    scene = api.scene_from_sequence(seq)
+    fr = api.frames_from_sequence(seq)
+    state = pf.init(jax.random.key(3), api.initial_prior(seq, scene, fr, opts), opts.config)
+    mask = jnp.ones(12, bool).at[9:].set(False)
+    cfg, params = opts.config, opts.params
+    want_state, want = jax.jit(lambda s, f, sc, m: pf.run(s, f, sc, params, cfg, m))(
+        state, fr, scene, mask
+    )
+    batch = jax.tree_util.tree_map(lambda a: a[None], (state, fr, scene, mask))
+    got_state, got = jax.jit(lambda s, f, sc, m: pf.run_batch(s, f, sc, params, cfg, m))(*batch)
+    assert got.pose.shape == (1, 12, 6) and got_state.position.shape == (1, 64, 3)
+    np.testing.assert_array_equal(np.asarray(got.pose[0]), np.asarray(want.pose))
+    np.testing.assert_array_equal(np.asarray(got_state.quat[0]), np.asarray(want_state.quat))
+    assert np.all(np.asarray(got.pose)[0, 9:] == 0.0)
