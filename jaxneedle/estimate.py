@@ -133,7 +133,6 @@ def weighted_estimate(positions: Array, quats: Array, log_weights: Array) -> Est
     q_inv = so3.quat_conjugate(mean_q)
     d_rot = _log_quats(jax.vmap(lambda q: so3.quat_multiply(q, q_inv))(quats))
     e = jnp.concatenate([positions - mean_pos, d_rot], axis=1)
-    cov = jnp.einsum("n,ni,nj->ij", w, e, e)
-    cov = 0.5 * (cov + cov.T)
+    cov = fastmath.weighted_outer_sum(w, e)  # symmetric by construction
     pose = jnp.concatenate([mean_pos, so3.axis_angle_from_quat(mean_q)])
     return Estimate(pose=pose, pose_cov=cov, mode_weight=dom_weight, bimodal=bimodal)

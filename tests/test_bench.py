@@ -199,6 +199,26 @@ def test_first_argmax_matches_numpy_argmax():
         assert int(fastmath.first_argmax(jnp.asarray(v32))) == int(np.argmax(v32))
 
 
+def test_weighted_outer_sum_matches_a_float64_einsum():
+    """The scatter matrix by separate reductions against float64 NumPy, alone and under
+    vmap over sequences (the batched filter's case), and exactly symmetric."""
+    rng = np.random.default_rng(8)
+    for n, k in ((1, 4), (64, 6), (5000, 6), (300, 3)):
+        w = rng.exponential(size=n)
+        x = rng.normal(size=(n, k))
+        want = np.einsum("n,ni,nj->ij", w, x, x)
+        got = np.asarray(
+            fastmath.weighted_outer_sum(jnp.asarray(w, jnp.float32), jnp.asarray(x, jnp.float32))
+        )
+        np.testing.assert_allclose(got, want, rtol=2e-5 * np.sqrt(n), atol=1e-5 * np.sqrt(n))
+        np.testing.assert_array_equal(got, got.T)
+    ws, xs = rng.exponential(size=(3, 64)), rng.normal(size=(3, 64, 4))
+    batched = jax.vmap(fastmath.weighted_outer_sum)(jnp.asarray(ws), jnp.asarray(xs))
+    np.testing.assert_allclose(
+        np.asarray(batched), np.einsum("bn,bni,bnj->bij", ws, xs, xs), rtol=1e-4, atol=1e-5
+    )
+
+
 def test_resampling_cdf_matches_float64_cumsum():
     """The pairwise-tree cdf against a float64 cumulative sum: O(log N) ulp."""
     rng = np.random.default_rng(3)

@@ -12,7 +12,8 @@ float32 polynomials instead, elementwise multiply-adds, selects and at most one 
 * ``atan_over``: ``atanf(t) / t``, the factor of a quaternion logarithm;
 
 and ``first_argmax``, ``jnp.argmax`` as two plain reductions (any dtype): XLA:CPU runs
-argmax's variadic (value, index) reduction as a scalar loop.
+argmax's variadic (value, index) reduction as a scalar loop; ``weighted_outer_sum``, a
+weighted scatter matrix as k (k + 1) / 2 plain reductions (any dtype) instead of a dot.
 
 Other dtypes use the ``jnp`` functions (``arccos``, ``sin_cos``).
 """
@@ -103,3 +104,19 @@ def first_argmax(v: Array) -> Array:
     as a vectorised max and min (about twice as fast on the CPU at N = 5000)."""
     index = lax.iota(jnp.int32, v.shape[0])
     return jnp.min(jnp.where(v == jnp.max(v), index, v.shape[0]))
+
+
+def weighted_outer_sum(weights: Array, x: Array) -> Array:
+    """``sum_n w_n x_n x_n^T`` ((k, k), symmetric) for (N,) weights and (N, k) rows.
+
+    One plain reduction per entry of the lower triangle (21 for k = 6), not an einsum:
+    under ``vmap`` over sequences the einsum is a batched dot of (k, N) by (N, k)
+    matrices, slow on XLA:CPU for small N (B = 1024 sequences of N = 64: 12.6 against
+    10.4 ms per frame for the whole filter step, with the Markley mean's 4 x 4); the
+    reductions fuse with the products and are no slower for one sequence.
+    """
+    k = x.shape[-1]
+    cols = [x[:, i] for i in range(k)]
+    wc = [weights * c for c in cols]
+    low = [[jnp.sum(wc[i] * cols[j]) for j in range(i + 1)] for i in range(k)]
+    return jnp.stack([jnp.stack([low[max(i, j)][min(i, j)] for j in range(k)]) for i in range(k)])

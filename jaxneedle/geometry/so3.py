@@ -176,7 +176,7 @@ def markley_mean(quats: Array, weights: Array) -> Array:
     Returns:
       (4,) unit quaternion with w >= 0.
     """
-    m = jnp.einsum("n,ni,nj->ij", weights, quats, quats)
+    m = fastmath.weighted_outer_sum(weights, quats)
     start = quats[fastmath.first_argmax(weights)]
     # The start must not be orthogonal to the dominant eigenvector: use the column of M
     # along the start (M start has a component v1 (v1 . start) lambda_1, and the start is
