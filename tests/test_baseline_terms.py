@@ -217,27 +217,23 @@ def test_fps_reference_is_the_peak_for_a_needle_facing_the_camera(x64):
     np.testing.assert_allclose(np.linalg.norm(d_px, axis=1), 500.0 * 0.012 / 0.15, rtol=1e-12)
     params = default_obs_params(1, 0.7, dtype=jnp.float64)
     got = fps.fps_body_log_likelihood(view, slots_px[None], valid, scene, params)
-    std = fps.reference_body_std_px(
-        view.tail_px,
-        jnp.asarray([True]),
-        view.tip_px,
-        jnp.asarray([True]),
-        valid,
-        params.sigma_px,
-        scene.arc_rad,
-    )
-    np.testing.assert_allclose(float(got), float(jnp.sum(-np.log(2 * np.pi) - 2 * jnp.log(std))))
+
+    def reference_std(tip_valid):
+        ok = jnp.asarray([True])
+        return fps.reference_body_std_px(
+            view.tail_px,
+            ok,
+            view.tip_px,
+            jnp.asarray([tip_valid]),
+            valid,
+            params.sigma_px,
+            scene.arc_rad,
+        )
+
+    peak = jnp.sum(-np.log(2 * np.pi) - 2 * jnp.log(reference_std(True)))
+    np.testing.assert_allclose(float(got), float(peak))
     # Without the tip the reference falls back to the pixel noise alone (an upper bound).
-    std_no_tip = fps.reference_body_std_px(
-        view.tail_px,
-        jnp.asarray([True]),
-        view.tip_px,
-        jnp.asarray([False]),
-        valid,
-        params.sigma_px,
-        scene.arc_rad,
-    )
-    np.testing.assert_allclose(np.asarray(std_no_tip), 0.7)
+    np.testing.assert_allclose(np.asarray(reference_std(False)), 0.7)
 
 
 def test_fps_tracking_does_not_lock_onto_the_registered_slots():

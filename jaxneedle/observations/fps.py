@@ -15,8 +15,9 @@ at ``arc`` times a Beta(j, m + 1 - j) variable, whose mean is the slot and whose
 adds ``(std * |d pixel / d angle|)^2`` to the pixel variance of each body point
 (isotropic: the registration error is treated as extra detector noise).  Without it the
 body points would be trusted to ``sigma_px`` while their slots are off by a good part of
-the arc (about 15 px in the paper scene): the filter then locks onto whichever wrong
-pose matches the slots (3-6 of 10 trials in every Table I cell, 34-51 deg off).  Keeping
+the arc (a std of 15-17 px in the paper scene): the filter then locked onto whichever
+wrong pose matched the slots (3-6 of 10 trials in every Table I cell, 38-51 deg mean
+orientation error; none with the spread).  Keeping
 the spread along the arc only (``sigma^2 I + std^2 J J^T``) is no better: its
 linearisation fails for offsets that large on a curved arc.
 """
@@ -125,10 +126,11 @@ def reference_body_std_px(
 ) -> Array:
     """(C, M) body-point std of a frame's zero-residual reference (the filter's
     track-loss test): the pixel noise plus the registration spread at the radius the
-    tail-tip chord implies, ``|tip - tail| / (2 sin(arc / 2))`` px per rad (exact for a
-    needle facing the camera; a tilted needle's spread is smaller, which makes the
-    reference a little lower).  A camera without both ends uses the pixel noise alone,
-    an upper bound of the density."""
+    tail-tip chord implies, ``|tip - tail| / (2 sin(arc / 2))`` px per rad.  Exact for a
+    needle facing the camera, an approximation of the per-point scale otherwise (a
+    factor of 2 in the spread moves a body point's peak by at most 2 log 2 = 1.4 nats).
+    A camera without both ends uses the pixel noise alone, an upper bound of the
+    density (its frames then look less consistent than they are)."""
     chord = jnp.sqrt(jnp.sum((tip_px - tail_px) ** 2, axis=-1))
     both = tail_valid & tip_valid
     radius_px = jnp.where(both, chord / (2.0 * jnp.sin(0.5 * arc_rad)), 0.0)
