@@ -238,8 +238,9 @@ def test_fps_reference_is_the_peak_for_a_needle_facing_the_camera(x64):
 
 def test_fps_tracking_does_not_lock_onto_the_registered_slots():
     """Paper scene, body points anywhere on the arc: trusting the slots to the pixel
-    noise put the filter on a wrong pose 20-90 deg off in half the trials; with the
-    registration spread in the variance every trial ends within 20 deg."""
+    noise put the filter on a wrong pose in 3-6 of 10 trials per Table I cell (one of
+    these 4 seeds ended 82 deg off); with the registration spread in the variance every
+    trial ends within 20 deg."""
     import jaxneedle
     from jaxneedle.experiments import pose_errors
 
