@@ -17,9 +17,9 @@ adds ``(std * |d pixel / d angle|)^2`` to the pixel variance of each body point
 body points would be trusted to ``sigma_px`` while their slots are off by a good part of
 the arc (a std of 15-17 px in the paper scene): the filter then locked onto whichever
 wrong pose matched the slots (3-6 of 10 trials in every Table I cell, 38-51 deg mean
-orientation error; none with the spread).  Keeping
-the spread along the arc only (``sigma^2 I + std^2 J J^T``) is no better: its
-linearisation fails for offsets that large on a curved arc.
+orientation error; none with the spread).  Keeping the spread along the arc only
+(``sigma^2 I + std^2 J J^T``) is no better: its linearisation fails for offsets that
+large on a curved arc.
 """
 
 from __future__ import annotations
