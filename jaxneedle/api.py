@@ -60,7 +60,12 @@ def _images(seq: Sequence, needs_images: bool) -> np.ndarray:
             "detection_image: the nccs model needs the sequence's detection images "
             "(key detection_image, (T, C, H, W) uint8), got none"
         )
-    return seq.detection_image.astype(np.float32) / 255.0
+    return _image_intensities(seq.detection_image)
+
+
+def _image_intensities(image: np.ndarray) -> np.ndarray:
+    """uint8 detection image(s) as the float32 intensities in [0, 1] the model reads."""
+    return image.astype(np.float32) / 255.0
 
 
 def frames_from_sequence(seq: Sequence, needs_images: bool = False, dtype=DTYPE) -> Frame:
@@ -595,6 +600,10 @@ class Tracker:
       init_pose: prior mean; None to initialise from the first usable detections.
       Other options as in ``track``.
 
+    Models that read images (``nccs``) take each frame's detection image in
+    ``update(..., detection_image=...)``; every camera must then have the same
+    ``image_size``, as in the sequence contract.
+
     Example:
       >>> tracker = jaxneedle.Tracker(sim.sequence, num_particles=1000)
       >>> est = tracker.update({"tail": ..., "tail_valid": ..., ...}, action=np.zeros(6))
@@ -630,8 +639,13 @@ class Tracker:
             obs_params,
             reinit_after,
         )
-        if self._opts.config.model.needs_images:
-            raise ValueError("model: the online Tracker does not support nccs (needs images)")
+        sizes = self._template.image_size
+        if self._opts.config.model.needs_images and np.any(sizes != sizes[0]):
+            raise ValueError(
+                f"image_size: model {self._opts.config.model.name!r} reads one detection "
+                "image per camera, stacked (C, H, W), so every camera needs the same "
+                f"image_size, got {sizes.tolist()}"
+            )
         self._scene = scene_from_sequence(self._template)
         self._no_image = np.zeros((self._template.num_cameras, 1, 1), np.dtype(DTYPE))
         self._state: pf.FilterState | None = None
@@ -649,7 +663,26 @@ class Tracker:
         self._state = None
         self.frames_seen = 0
 
-    def _frame(self, detections, action) -> tuple[dict, np.ndarray, Frame]:
+    def _image(self, detection_image) -> np.ndarray:
+        model = self._opts.config.model
+        if not model.needs_images:
+            if detection_image is not None:
+                raise ValueError(
+                    f"detection_image: model {model.name!r} does not read images (nccs "
+                    "does); pass None"
+                )
+            return self._no_image
+        if detection_image is None:
+            w, h = (int(v) for v in self._template.image_size[0])
+            raise ValueError(
+                f"detection_image: model {model.name!r} needs each frame's detection image, "
+                f"(C, H, W) uint8 with C={self._template.num_cameras}, H={h}, W={w}, got "
+                "none (an all-zero image means no image this frame)"
+            )
+        image = contract.validate_detection_image(detection_image, self._template.image_size)
+        return _image_intensities(image)
+
+    def _frame(self, detections, action, detection_image=None) -> tuple[dict, np.ndarray, Frame]:
         """Validate one frame on the host (NumPy only: nothing is traced or transferred
         here) and build the device-side ``Frame`` from it."""
         c, m = self._template.num_cameras, self._template.num_body
@@ -683,7 +716,7 @@ class Tracker:
             body_px=det["body"].astype(dtype),
             body_valid=det["body_valid"],
             action=act.astype(dtype),
-            image=self._no_image,
+            image=self._image(detection_image).astype(dtype, copy=False),
         )
         return det, act, frame
 
@@ -696,15 +729,19 @@ class Tracker:
         )
         return contract.validate_sequence(one)
 
-    def update(self, detections, action=None) -> Estimate:
+    def update(self, detections, action=None, detection_image=None) -> Estimate:
         """Fuse one frame of detections (per-camera arrays, no T axis) and an action (6,).
+
+        ``detection_image``: for models that read images (``nccs``) the frame's
+        detection image, (C, H, W) uint8 as one frame of the contract's
+        ``detection_image`` (an all-zero image: none this frame); None otherwise.
 
         Before the first usable frame (no init_pose: a camera must see the tail and >= 5
         points) nothing is tracked: the prior comes from that frame's detections, so
         earlier actions do not matter, and the returned estimate has status
         ``STATUS_NO_DETECTIONS``, zeros as pose and an infinite covariance.
         """
-        det, act, frame = self._frame(detections, action)
+        det, act, frame = self._frame(detections, action, detection_image)
         if self._state is None:
             one = self._first_frame_sequence(det, act)
             try:

@@ -170,7 +170,8 @@ def bench_presets(
     the warm calls added (0).  Online: the first update (which compiles) is reported
     apart; p50 / p99 are over the remaining updates, each one frame end to end (host
     input validation, the compiled step, the device-to-host copy of the estimate), on
-    a separate simulation of ``online_frames + 1`` frames of the same scene.
+    a separate simulation of ``online_frames + 1`` frames of the same scene; for
+    ``nccs`` each update also validates and converts the frame's detection images.
     """
     rows = []
     for name in models:
@@ -199,8 +200,7 @@ def bench_presets(
             "compiles": compiles,
             "recompiles": api.compile_count() - before - compiles,
         }
-        if not model.needs_images:
-            row.update(_online_latency(name, num_particles, online_frames))
+        row.update(_online_latency(name, num_particles, online_frames))
         rows.append(row)
     return {"environment": environment(), "rows": rows}
 
@@ -210,15 +210,17 @@ def _online_latency(model: str, num_particles: int, num_frames: int) -> dict:
     frames (its own simulation, so the loop never jumps back to the first frame and
     the tracker measured is a tracker that tracks: the row carries its median error and
     how many frames were resampled, inconsistent or re-seeded)."""
-    seq = _paper_sequence(num_frames + 1)
+    needs_images = presets_lib.get_model(model).needs_images
+    seq = _paper_sequence(num_frames + 1, render=needs_images)
     tracker = api.Tracker(seq, model=model, num_particles=num_particles, init_pose=seq.init_pose)
     latencies, poses, statuses = [], [], []
     first = None
     for t in range(seq.num_frames):
         detections = contract.frame_detections(seq, t)
         action = seq.actions[t] if seq.actions is not None else None
+        image = seq.detection_image[t] if needs_images else None
         start = time.perf_counter()
-        est = tracker.update(detections, action)
+        est = tracker.update(detections, action, detection_image=image)
         elapsed = time.perf_counter() - start
         poses.append(est.pose)
         statuses.append(est.status)

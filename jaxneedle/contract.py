@@ -394,18 +394,9 @@ def validate_sequence(seq: Sequence) -> Sequence:
 
     detection_image = None
     if seq.detection_image is not None:
-        img = _as_array("detection_image", seq.detection_image)
-        if img.dtype != np.uint8:
-            raise ContractError(f"detection_image: expected dtype uint8, got {img.dtype}")
-        _match_shape("detection_image", img, ("T", "C", "H", "W"), dims)
-        wh = np.array([dims["W"], dims["H"]], dtype=np.int64)
-        for c in range(dims["C"]):
-            if not np.array_equal(image_size[c], wh):
-                raise ContractError(
-                    f"detection_image: camera {c}: image is {dims['W']}x{dims['H']} (W x H) but "
-                    f"image_size is {image_size[c, 0]}x{image_size[c, 1]}"
-                )
-        detection_image = np.array(img, dtype=np.uint8, order="C", copy=True)
+        detection_image = _detection_image(
+            seq.detection_image, ("T", "C", "H", "W"), dims, image_size
+        )
 
     return Sequence(
         intrinsics=intrinsics,
@@ -462,6 +453,41 @@ def validate_detections(
         for key, pattern in _DETECTION_PATTERNS.items()
     }
     return _detection_fields({**missing, **detections}, (), dims)
+
+
+def _detection_image(
+    value: Any, pattern: tuple[str, ...], dims: dict, image_size: np.ndarray
+) -> np.ndarray:
+    """A uint8 detection image of shape ``pattern`` (ending in C, H, W) whose (W, H) is
+    every camera's ``image_size``: a fresh C-contiguous copy."""
+    img = _as_array("detection_image", value)
+    if img.dtype != np.uint8:
+        raise ContractError(f"detection_image: expected dtype uint8, got {img.dtype}")
+    _match_shape("detection_image", img, pattern, dims)
+    h, w = img.shape[-2:]
+    for c in range(img.shape[-3]):
+        if not np.array_equal(image_size[c], (w, h)):
+            raise ContractError(
+                f"detection_image: camera {c}: image is {w}x{h} (W x H) but "
+                f"image_size is {image_size[c, 0]}x{image_size[c, 1]}"
+            )
+    return np.array(img, dtype=np.uint8, order="C", copy=True)
+
+
+def validate_detection_image(image: Any, image_size: Any) -> np.ndarray:
+    """Validates one frame's detection image (no T axis) for the ``nccs`` model: uint8
+    of shape (C, H, W), with (W, H) equal to ``image_size[c]`` (``(C, 2)``) for every
+    camera.
+
+    Returns:
+      A fresh uint8 copy.
+
+    Raises:
+      ContractError: naming ``detection_image``, e.g. ``"detection_image: expected dtype
+        uint8, got float32"``.
+    """
+    size = np.asarray(image_size)
+    return _detection_image(image, ("C", "H", "W"), {"C": size.shape[0]}, size)
 
 
 def sequence_from_arrays(arrays: Mapping[str, Any]) -> Sequence:

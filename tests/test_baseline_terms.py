@@ -250,3 +250,110 @@ def test_fps_tracking_does_not_lock_onto_the_registered_slots():
         res = jaxneedle.track(sim.sequence, model="fps", num_particles=1000, seed=seed)
         final.append(pose_errors(res.pose, sim.sequence.gt_pose)["rotation_deg"][-1])
     assert max(final) < 20.0, final
+
+
+# --------------------------------------------------------------------------- NCCS
+
+
+def _nccs_frame(image: np.ndarray) -> Frame:
+    c = image.shape[0]
+    return Frame(
+        tail_px=jnp.zeros((c, 2)),
+        tail_valid=jnp.zeros(c, bool),
+        tip_px=jnp.zeros((c, 2)),
+        tip_valid=jnp.zeros(c, bool),
+        body_px=jnp.zeros((c, 0, 2)),
+        body_valid=jnp.zeros((c, 0), bool),
+        action=jnp.zeros(6),
+        image=jnp.asarray(image),
+    )
+
+
+def test_nccs_blur_matches_opencv_sepfilter(x64):
+    """The detection image's blur (shifted sums, zero padding; float32, as the model
+    computes it) against ``cv2.sepFilter2D`` in float64 with a constant (zero) border."""
+    import cv2
+
+    from jaxneedle.observations import nccs
+
+    rng = np.random.default_rng(3)
+    image = rng.random((2, 40, 56))
+    params = default_obs_params(2, 1.0, dtype=jnp.float64)
+    feats = nccs.prepare_nccs(_nccs_frame(image), params)
+    kernel = np.exp(-0.5 * np.arange(-5.0, 6.0) ** 2 / 1.5**2)
+    for c in range(2):
+        ref = cv2.sepFilter2D(image[c], cv2.CV_64F, kernel, kernel, borderType=cv2.BORDER_CONSTANT)
+        np.testing.assert_allclose(np.asarray(feats.blurred[c]), ref, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(feats.sum_d), image.sum(axis=(1, 2)), rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(feats.sum_d2), (image**2).sum(axis=(1, 2)), rtol=1e-5)
+
+
+def test_nccs_closed_form_equals_the_ncc_of_the_rendered_image(x64):
+    """The closed-form NCC (no per-particle image) against the NCC computed over the
+    pixels of the explicitly rendered splat image, in float64 NumPy.  At integer splat
+    centres the closed form is exact up to float32 and the kernel's truncation at 3.3
+    std (1.1e-4 here); between pixels it interpolates the blurred image bilinearly
+    (0.016-0.021 here, on an NCC of 0.62)."""
+    from jaxneedle.observations import nccs
+
+    rng = np.random.default_rng(5)
+    h, w, width = 48, 64, 1.5
+    ys, xs = np.mgrid[0:h, 0:w]
+
+    def render_np(centers):
+        d2 = (xs[..., None] - centers[:, 0]) ** 2 + (ys[..., None] - centers[:, 1]) ** 2
+        return np.exp(-0.5 * d2 / width**2).sum(axis=-1)
+
+    integer = rng.integers(10, [w - 10, h - 10], size=(12, 2)).astype(float)
+    # a detection image that resembles the splats: shifted ones, blobs elsewhere, noise
+    decoys = rng.uniform(5, [w - 5, h - 5], size=(6, 2))
+    shifted = integer + rng.normal(0.0, 1.0, integer.shape)
+    image = render_np(np.concatenate([shifted, decoys]))[None] + 0.2 * rng.random((1, h, w))
+    params = default_obs_params(1, 1.0, dtype=jnp.float64)
+    feats = nccs.prepare_nccs(_nccs_frame(image), params)
+
+    def ncc_np(centers):
+        return np.corrcoef(image[0].ravel(), render_np(centers).ravel())[0, 1]
+
+    def ncc_jax(centers):
+        return float(
+            nccs.ncc_closed_form(
+                jnp.asarray(centers),
+                feats.corners[0],
+                feats.sum_d[0],
+                feats.sum_d2[0],
+                feats.num_pixels,
+                jnp.float64(width),
+            )
+        )
+
+    assert 0.3 < ncc_np(integer) < 0.95
+    assert abs(ncc_jax(integer) - ncc_np(integer)) < 3e-4
+    between = integer + rng.uniform(-0.5, 0.5, size=integer.shape)
+    assert abs(ncc_jax(between) - ncc_np(between)) < 0.03
+    assert abs(ncc_jax(shifted) - ncc_np(shifted)) < 0.03
+    # the explicit rendering helper is the NumPy rendering
+    rendered = np.asarray(nccs.render_splats(jnp.asarray(integer), h, w, jnp.float64(width)))
+    np.testing.assert_allclose(rendered, render_np(integer), rtol=1e-12)
+
+
+def test_nccs_corner_gather_equals_the_four_pixel_bilinear_sample():
+    """One gather from ``corner_stack`` gives ``bilinear``'s four-read sample, at the
+    borders and outside the image (zero) too."""
+    from jaxneedle.observations import nccs
+
+    rng = np.random.default_rng(11)
+    image = jnp.asarray(rng.random((9, 13)), jnp.float32)
+    px = np.concatenate(
+        [
+            rng.uniform(-2.0, 15.0, (200, 2)),
+            [[0.0, 0.0], [12.0, 8.0], [-0.5, 4.0], [12.5, 4.0], [6.0, -0.99], [6.0, 8.99]],
+            [[-1.0, 3.0], [13.0, 3.0], [-30.0, 3.0], [3.0, 40.0]],
+        ]
+    ).astype(np.float32)
+    corners = nccs.corner_stack(image)
+    assert corners.shape == (10, 14, 4)
+    got = nccs.bilinear_from_corners(corners, jnp.asarray(px))
+    want = nccs.bilinear(image, jnp.asarray(px))
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    assert np.all(np.asarray(got)[-2:] == 0.0)

@@ -228,6 +228,64 @@ def test_tracker_online_equals_offline_track():
     np.testing.assert_allclose(np.stack([e.ess for e in online]), offline.ess, rtol=1e-5)
 
 
+def _nccs_sequence(num_frames: int):
+    sim = simulate(
+        scene="paper",
+        motion="moving",
+        num_frames=num_frames,
+        seed=3,
+        include_init_pose=True,
+        render=True,
+        detection_image="keypoints",
+    )
+    return sim.sequence
+
+
+def test_tracker_online_nccs_equals_offline_track():
+    """``nccs`` online: each update takes the frame's detection image and gives the
+    offline estimates (same step, same key stream)."""
+    seq = _nccs_sequence(8)
+    offline = jn.track(seq, model="nccs", num_particles=128, seed=4, chunk_size=8)
+    tracker = jn.Tracker(seq, model="nccs", num_particles=128, seed=4, init_pose=seq.init_pose)
+    online = [
+        tracker.update(
+            contract.frame_detections(seq, t),
+            seq.actions[t],
+            detection_image=seq.detection_image[t],
+        )
+        for t in range(8)
+    ]
+    np.testing.assert_allclose(np.stack([e.pose for e in online]), offline.pose, atol=1e-6)
+    np.testing.assert_allclose(np.stack([e.ess for e in online]), offline.ess, rtol=1e-5)
+
+
+def test_tracker_checks_the_detection_image():
+    seq = _nccs_sequence(2)
+    det, image = contract.frame_detections(seq, 0), seq.detection_image[0]
+    tracker = jn.Tracker(seq, model="nccs", num_particles=64, init_pose=seq.init_pose)
+    with pytest.raises(ValueError, match=r"detection_image: model 'nccs' needs .* H=256, W=256"):
+        tracker.update(det, seq.actions[0])
+    with pytest.raises(ValueError, match="detection_image: expected dtype uint8, got float32"):
+        tracker.update(det, seq.actions[0], detection_image=image.astype(np.float32))
+    with pytest.raises(ValueError, match=r"detection_image: expected shape \(C, H, W\) with C=2"):
+        tracker.update(det, seq.actions[0], detection_image=image[:1])
+    with pytest.raises(ValueError, match="detection_image: camera 0: image is 256x10"):
+        tracker.update(det, seq.actions[0], detection_image=image[:, :10])
+    assert tracker.frames_seen == 0
+    # an all-zero image: no image this frame, prediction only
+    est = tracker.update(det, seq.actions[0], detection_image=np.zeros_like(image))
+    assert est.status & pf.STATUS_NO_DETECTIONS and np.all(np.isfinite(est.pose))
+    est = tracker.update(contract.frame_detections(seq, 1), seq.actions[1], detection_image=image)
+    assert not est.status & pf.STATUS_NO_DETECTIONS and np.all(np.isfinite(est.pose_cov))
+    points_only = jn.Tracker(seq, num_particles=64, init_pose=seq.init_pose)
+    with pytest.raises(ValueError, match="detection_image: model '2pt\\+em' does not read"):
+        points_only.update(det, seq.actions[0], detection_image=image)
+    sizes = seq.image_size.copy()
+    sizes[1] = (320, 240)
+    with pytest.raises(ValueError, match="image_size: model 'nccs' .* same image_size"):
+        jn.Tracker(seq._replace(image_size=sizes), model="nccs", num_particles=64)
+
+
 def test_tracker_estimate_unpacks_every_step_info_field():
     """The online step packs ``StepInfo`` into one vector; the Estimate it unpacks
     equals the fields of ``filter.step`` run on the same state and frame."""
