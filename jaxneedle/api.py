@@ -21,7 +21,7 @@ from jaxneedle import contract, initialise
 from jaxneedle import filter as pf
 from jaxneedle.contract import Sequence, TrackResult
 from jaxneedle.motion import default_motion_std
-from jaxneedle.observations import presets
+from jaxneedle.observations import nccs, presets
 from jaxneedle.observations.params import ObsParams, default_obs_params
 from jaxneedle.types import Frame, Scene
 
@@ -128,6 +128,53 @@ class Options(NamedTuple):
     seed: int
 
 
+#: ``ObsParams`` fields: shape (``"C"``: one per camera) and the open / closed range
+#: of valid values.
+_OBS_PARAM_RULES: dict[str, tuple[tuple, str, float, float]] = {
+    "sigma_px": (("C",), "(0, inf)", 0.0, math.inf),
+    "ep_std": ((5,), "(0, inf)", 0.0, math.inf),
+    "pose_std": ((6,), "(0, inf)", 0.0, math.inf),
+    "outlier_prob": ((), "[0, 1)", 0.0, 1.0),
+    "nccs_gain": ((), "[0, inf)", 0.0, math.inf),
+    "nccs_width_px": ((), f"(0, {nccs.MAX_WIDTH_PX:.3g}]", 0.0, nccs.MAX_WIDTH_PX),
+}
+
+
+def check_obs_params(obs_params, num_cameras: int) -> ObsParams:
+    """Validates user-given observation parameters (host side, before anything is
+    traced): an ``ObsParams`` whose fields have the expected shapes and finite values in
+    range (``sigma_px`` one per camera).  Returns them as ``DTYPE`` arrays.
+
+    Raises:
+      ValueError: naming the field, e.g. ``"obs_params.sigma_px: expected shape (2,)
+        (one per camera), got (3,)"``.
+    """
+    if not isinstance(obs_params, ObsParams):
+        raise ValueError(
+            "obs_params: expected an ObsParams (e.g. from "
+            f"jaxneedle.observations.default_obs_params), got {type(obs_params).__name__}"
+        )
+    out = {}
+    for name, (pattern, text, low, high) in _OBS_PARAM_RULES.items():
+        field = f"obs_params.{name}"
+        given = getattr(obs_params, name)
+        try:
+            value = np.asarray(given, np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(f"{field}: expected numbers, got {given!r}") from None
+        shape = tuple(num_cameras if d == "C" else d for d in pattern)
+        if value.shape != shape:
+            per = " (one per camera)" if pattern == ("C",) else ""
+            raise ValueError(f"{field}: expected shape {shape}{per}, got {value.shape}")
+        closed_low, closed_high = text[0] == "[", text[-1] == "]"
+        ok = np.isfinite(value) & (value >= low if closed_low else value > low)
+        ok &= value <= high if closed_high else value < high
+        if not np.all(ok):
+            raise ValueError(f"{field}: expected finite values in {text}, got {value.tolist()}")
+        out[name] = jnp.asarray(value, DTYPE)
+    return ObsParams(**out)
+
+
 def make_options(
     num_cameras: int,
     model: str | presets.ObservationModel = "2pt+em",
@@ -164,6 +211,8 @@ def make_options(
     sigma = _check_sigma(pixel_sigma, num_cameras)
     if obs_params is None:
         obs_params = default_obs_params(num_cameras, sigma, dtype=DTYPE)
+    else:
+        obs_params = check_obs_params(obs_params, num_cameras)
     params = pf.FilterParams(motion_std=default_motion_std(pos, rot, DTYPE), obs=obs_params)
     return Options(config, params, _pair("init_std", init_std, DEFAULT_INIT_STD), seed)
 

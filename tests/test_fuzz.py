@@ -390,6 +390,48 @@ def test_bad_track_options_raise_before_tracing(kwargs, name):
     assert api.compile_count() == compiled_before
 
 
+@pytest.mark.parametrize(
+    "name, value, fragment",
+    [  # value: a function of the number of cameras C
+        ("sigma_px", lambda c: [1.0] * (c + 1), r"expected shape \(\d,\) \(one per camera\)"),
+        ("sigma_px", lambda c: "C", "expected numbers, got 'C'"),
+        ("sigma_px", lambda c: [0.0] * c, r"expected finite values in \(0, inf\)"),
+        ("ep_std", lambda c: [2.0] * 4, r"expected shape \(5,\)"),
+        ("pose_std", lambda c: [np.nan] * 6, "expected finite values"),
+        ("outlier_prob", lambda c: 1.0, r"expected finite values in \[0, 1\)"),
+        ("outlier_prob", lambda c: None, "expected finite values"),
+        ("nccs_gain", lambda c: -1.0, r"expected finite values in \[0, inf\)"),
+        ("nccs_width_px", lambda c: 3.0, r"expected finite values in \(0, 1\.67\]"),
+        ("nccs_width_px", lambda c: [1.5, 1.5], r"expected shape \(\)"),
+    ],
+)
+def test_bad_obs_params_raise_before_tracing(name, value, fragment):
+    from jaxneedle.observations import default_obs_params
+
+    seq = make_sequence(num_frames=3)
+    base = default_obs_params(seq.num_cameras)
+    compiled_before = api.compile_count()
+    bad = base._replace(**{name: value(seq.num_cameras)})
+    with pytest.raises(ValueError, match=f"^obs_params\\.{name}: {fragment}"):
+        api.track(seq, num_particles=8, obs_params=bad)
+    with pytest.raises(ValueError, match="^obs_params: expected an ObsParams"):
+        api.track(seq, num_particles=8, obs_params=base._asdict())
+    assert api.compile_count() == compiled_before
+
+
+def test_obs_params_in_float64_track_like_the_defaults():
+    """Valid user parameters, here float64 NumPy arrays, are converted to the filter's
+    dtype: the same estimates as the defaults they equal."""
+    from jaxneedle.observations import default_obs_params
+
+    seq = make_sequence(num_frames=3)
+    given = default_obs_params(seq.num_cameras, 1.0)
+    given = given._replace(**{k: np.asarray(v, np.float64) for k, v in given._asdict().items()})
+    a = api.track(seq, num_particles=16, obs_params=given)
+    b = api.track(seq, num_particles=16)
+    np.testing.assert_array_equal(a.pose, b.pose)
+
+
 def test_bad_sequence_argument_to_track():
     with pytest.raises(ValueError, match="^sequence: "):
         api.track(42, num_particles=8)

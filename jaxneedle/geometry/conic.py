@@ -12,7 +12,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-from jax import Array
+from jax import Array, lax
 
 from jaxneedle.geometry import camera, fastmath
 
@@ -225,17 +225,6 @@ def sampson_distance_from_entries(
     return f / g_safe
 
 
-def _argmin_last_axis(x: Array) -> Array:
-    """``argmin(x, axis=-1)`` (first minimum) for a short last axis, as elementwise
-    selects: XLA's variadic argmin reduction is slow under ``vmap`` on the CPU."""
-    best_val, best_idx = x[..., 0], jnp.zeros(x.shape[:-1], jnp.int32)
-    for k in range(1, x.shape[-1]):
-        better = x[..., k] < best_val
-        best_val = jnp.where(better, x[..., k], best_val)
-        best_idx = jnp.where(better, k, best_idx)
-    return best_idx
-
-
 def arc_distance_px(
     rotation_cam_needle: Array,
     center_cam_m: Array,
@@ -329,63 +318,101 @@ def _arc_search(
     intrinsics,
     pts,
 ):
-    """(K,) distances and the (K,) arc angles of the closest points found."""
-    angles = jnp.linspace(0.0, 1.0, num_coarse) * arc_rad
+    """(K,) distances and the (K,) arc angles of the closest points found.
 
-    r1 = radius_m * rotation_cam_needle[:, 0]
-    r2 = radius_m * rotation_cam_needle[:, 1]
+    Written on scalars (3-vectors as their components, the coarse samples and the two
+    starts written out; ``lax.scan`` over the K pixels and ``fori_loop`` over the
+    steps keep the compiled code small): under ``vmap`` every operation is then a
+    loop over the particles alone, vectorised; with the small (K, S, 3) axes
+    innermost the same search ran 5-10x slower on the CPU.
+    """
+    r1 = [radius_m * rotation_cam_needle[i, 0] for i in range(3)]
+    r2 = [radius_m * rotation_cam_needle[i, 1] for i in range(3)]
+    t = [center_cam_m[i] for i in range(3)]
+    k00, k01, k02 = intrinsics[0, 0], intrinsics[0, 1], intrinsics[0, 2]
+    k11, k12 = intrinsics[1, 1], intrinsics[1, 2]
 
-    def proj(phi):
-        return _arc_point_px(rotation_cam_needle, center_cam_m, radius_m, intrinsics, phi)
+    def circle_point(sin_phi, cos_phi):
+        return [cos_phi * r1[i] + sin_phi * r2[i] + t[i] for i in range(3)]
 
-    samples = proj(angles)  # (S, 2)
-    d2 = jnp.sum((pts[:, None, :] - samples[None]) ** 2, axis=-1)  # (K, S)
-    # Two starts, the two closest coarse samples: a point beside a tight bend of the
-    # image arc can have two nearly equal local minima (or one at an end).
-    # (Elementwise selects only: sorts and gathers are slow under vmap on the CPU.)
-    num_pts = pts.shape[0]
-    step_scale = arc_rad / (num_coarse - 1)
-    first = _argmin_last_axis(d2)
-    d2_rest = jnp.where(jnp.arange(num_coarse) == first[:, None], jnp.inf, d2)
-    second = _argmin_last_axis(d2_rest)
-    phi = jnp.concatenate([first, second]).astype(d2.dtype) * step_scale  # (2K,)
-    dist2 = jnp.concatenate([jnp.min(d2, axis=1), jnp.min(d2_rest, axis=1)])
-    pts = jnp.concatenate([pts, pts])
-    for _ in range(gauss_newton_steps):
+    def pixel(p):  # camera.project, on components
+        z = jnp.where(p[2] > camera.MIN_DEPTH_M, p[2], 1.0)
+        x, y = p[0] / z, p[1] / z
+        return k00 * x + k01 * y + k02, k11 * y + k12
+
+    def arc_pixel(phi):
         sin_phi, cos_phi = fastmath.sin_cos(phi)
-        p_cam = cos_phi[:, None] * r1 + sin_phi[:, None] * r2 + center_cam_m  # (2K, 3)
-        dp_cam = -sin_phi[:, None] * r1 + cos_phi[:, None] * r2
-        ddp_cam = center_cam_m - p_cam  # second derivative of the circle point
-        z = jnp.where(p_cam[:, 2] > camera.MIN_DEPTH_M, p_cam[:, 2], 1.0)
-        uv, _ = camera.project(p_cam, intrinsics)
+        return pixel(circle_point(sin_phi, cos_phi))
+
+    step_scale = arc_rad / (num_coarse - 1)
+    angles = jnp.linspace(0.0, 1.0, num_coarse) * arc_rad
+    samples = [arc_pixel(angles[s]) for s in range(num_coarse)]
+
+    def step(pu, pv, phi):
+        """One safeguarded step from ``phi``: the best of (no move, Gauss-Newton,
+        Newton, half a Newton step); returns (dist2, phi)."""
+        sin_phi, cos_phi = fastmath.sin_cos(phi)
+        p_cam = circle_point(sin_phi, cos_phi)
+        dp_cam = [-sin_phi * r1[i] + cos_phi * r2[i] for i in range(3)]
+        ddp_cam = [t[i] - p_cam[i] for i in range(3)]  # second derivative
+        z = jnp.where(p_cam[2] > camera.MIN_DEPTH_M, p_cam[2], 1.0)
+        u, v = pixel(p_cam)
         # First and second derivatives of (x/z, y/z) w.r.t. phi.
-        dx = (dp_cam[:, 0] * z - p_cam[:, 0] * dp_cam[:, 2]) / (z * z)
-        dy = (dp_cam[:, 1] * z - p_cam[:, 1] * dp_cam[:, 2]) / (z * z)
-        dz = dp_cam[:, 2]
-        ddx = (ddp_cam[:, 0] * z - p_cam[:, 0] * ddp_cam[:, 2]) / (z * z) - 2.0 * dz * dx / z
-        ddy = (ddp_cam[:, 1] * z - p_cam[:, 1] * ddp_cam[:, 2]) / (z * z) - 2.0 * dz * dy / z
-        du = intrinsics[0, 0] * dx + intrinsics[0, 1] * dy
-        dv = intrinsics[1, 1] * dy
-        ddu = intrinsics[0, 0] * ddx + intrinsics[0, 1] * ddy
-        ddv = intrinsics[1, 1] * ddy
-        res = uv - pts
+        dx = (dp_cam[0] * z - p_cam[0] * dp_cam[2]) / (z * z)
+        dy = (dp_cam[1] * z - p_cam[1] * dp_cam[2]) / (z * z)
+        dz = dp_cam[2]
+        ddx = (ddp_cam[0] * z - p_cam[0] * ddp_cam[2]) / (z * z) - 2.0 * dz * dx / z
+        ddy = (ddp_cam[1] * z - p_cam[1] * ddp_cam[2]) / (z * z) - 2.0 * dz * dy / z
+        du = k00 * dx + k01 * dy
+        dv = k11 * dy
+        ddu = k00 * ddx + k01 * ddy
+        ddv = k11 * ddy
+        res_u, res_v = u - pu, v - pv
         jtj = du * du + dv * dv
-        jtr = du * res[:, 0] + dv * res[:, 1]
-        hess = jtj + ddu * res[:, 0] + ddv * res[:, 1]
+        jtr = du * res_u + dv * res_v
+        hess = jtj + ddu * res_u + ddv * res_v
         gn = -jtr / jnp.maximum(jtj, _eps(jtj))
         # Where the distance is locally concave in phi, try a full step downhill instead.
         newton = jnp.where(
             hess > 0.0, -jtr / jnp.where(hess > 0.0, hess, 1.0), -jnp.sign(jtr) * step_scale
         )
         newton = jnp.clip(newton, -step_scale, step_scale)
-        steps = jnp.stack([jnp.clip(gn, -step_scale, step_scale), newton, 0.5 * newton])
-        cands = jnp.clip(phi[None] + steps, 0.0, arc_rad)
-        cost = jnp.sum((proj(cands) - pts[None]) ** 2, axis=-1)  # (3, 2K)
-        dist2 = jnp.sum(res * res, axis=-1)  # staying put is the fallback
-        for k in range(3):
-            better = cost[k] < dist2
-            phi = jnp.where(better, cands[k], phi)
-            dist2 = jnp.where(better, cost[k], dist2)
-    first_wins = dist2[:num_pts] <= dist2[num_pts:]
-    dist = _safe_sqrt(jnp.minimum(dist2[:num_pts], dist2[num_pts:]))
-    return dist, jnp.where(first_wins, phi[:num_pts], phi[num_pts:])
+        dist2, best = res_u * res_u + res_v * res_v, phi  # staying put is the fallback
+        for delta in (jnp.clip(gn, -step_scale, step_scale), newton, 0.5 * newton):
+            cand = jnp.clip(phi + delta, 0.0, arc_rad)
+            cu, cv = arc_pixel(cand)
+            cost = (cu - pu) ** 2 + (cv - pv) ** 2
+            better = cost < dist2
+            best = jnp.where(better, cand, best)
+            dist2 = jnp.where(better, cost, dist2)
+        return dist2, best
+
+    def one_pixel(_, px):
+        pu, pv = px[0], px[1]
+        d2 = [(pu - su) ** 2 + (pv - sv) ** 2 for su, sv in samples]
+        # Two starts, the two closest coarse samples: a point beside a tight bend of the
+        # image arc can have two nearly equal local minima (or one at an end).
+        best, first = d2[0], jnp.zeros((), jnp.int32)
+        for s in range(1, num_coarse):
+            better = d2[s] < best
+            best, first = jnp.where(better, d2[s], best), jnp.where(better, s, first)
+        best2, second = jnp.full_like(best, jnp.inf), jnp.zeros((), jnp.int32)
+        for s in range(num_coarse):
+            better = (s != first) & (d2[s] < best2)
+            best2, second = jnp.where(better, d2[s], best2), jnp.where(better, s, second)
+
+        def refine(_, carry):
+            (_, phi_a), (_, phi_b) = carry
+            return step(pu, pv, phi_a), step(pu, pv, phi_b)
+
+        starts = (
+            (best, first.astype(best.dtype) * step_scale),
+            (best2, second.astype(best.dtype) * step_scale),
+        )
+        (dist2_a, phi_a), (dist2_b, phi_b) = lax.fori_loop(0, gauss_newton_steps, refine, starts)
+        first_wins = dist2_a <= dist2_b
+        dist = _safe_sqrt(jnp.minimum(dist2_a, dist2_b))
+        return None, (dist, jnp.where(first_wins, phi_a, phi_b))
+
+    _, (dists, phis) = lax.scan(one_pixel, None, pts)
+    return dists, phis

@@ -7,7 +7,6 @@ arc (tail to tip), found by a coarse search plus Gauss-Newton on the arc angle.
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 from jax import Array
 
@@ -19,12 +18,23 @@ from jaxneedle.types import Scene
 
 
 def arc_distances(view: NeedleView, points_px: Array, scene: Scene) -> Array:
-    """(C, K) distances (px) of per-camera pixels to the projected arc."""
+    """(C, K) distances (px) of per-camera pixels to the projected arc.
 
-    def one_camera(rot, ctr, k, pts):
-        return conic.arc_distance_px(rot, ctr, scene.radius_m, scene.arc_rad, k, pts)
-
-    return jax.vmap(one_camera)(view.rotation_cam, view.center_cam, scene.intrinsics, points_px)
+    Cameras in a Python loop, not ``vmap``: under the particles' vmap each camera's
+    search is then a loop over the particles alone (vectorised on the CPU)."""
+    return jnp.stack(
+        [
+            conic.arc_distance_px(
+                view.rotation_cam[c],
+                view.center_cam[c],
+                scene.radius_m,
+                scene.arc_rad,
+                scene.intrinsics[c],
+                points_px[c],
+            )
+            for c in range(points_px.shape[0])
+        ]
+    )
 
 
 def em_arc_log_likelihood(

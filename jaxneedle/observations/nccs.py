@@ -28,6 +28,10 @@ from jaxneedle.observations.view import NeedleView
 from jaxneedle.types import Frame, Scene
 
 NUM_SPLATS = 16
+#: Half-width (px) of the detection image's blur kernel: it covers the splat profile to
+#: 3 std for widths up to ``MAX_WIDTH_PX``.
+BLUR_RADIUS_PX = 5
+MAX_WIDTH_PX = BLUR_RADIUS_PX / 3.0
 
 
 class NccFeatures(NamedTuple):
@@ -60,7 +64,7 @@ def _separable_blur(image: Array, kernel: Array) -> Array:
 
 def prepare_nccs(frame: Frame, params: ObsParams) -> NccFeatures:
     image = frame.image.astype(jnp.float32)
-    kernel = _gaussian_kernel(params.nccs_width_px, 5)
+    kernel = _gaussian_kernel(params.nccs_width_px, BLUR_RADIUS_PX)
     # The barriers keep the blur and the corner stack loops of their own: fused into
     # their consumers, each would be recomputed for every read (4 corners, S splats).
     blurred = lax.optimization_barrier(jax.vmap(lambda im: _separable_blur(im, kernel))(image))
