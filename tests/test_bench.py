@@ -260,6 +260,21 @@ def test_fast_rotations_match_so3_and_libm():
     )
 
 
+def test_fast_arctan2_matches_float64_libm_in_every_quadrant():
+    rng = np.random.default_rng(4)
+    scale = np.exp(rng.uniform(-20.0, 20.0, size=(200000, 1)))
+    yx = (rng.normal(size=(200000, 2)) * scale).astype(np.float32)
+    axes = np.array([[0, 0], [0, 1], [0, -1], [1, 0], [-1, 0], [1, 1], [-1, -1]], np.float32)
+    yx = np.concatenate([yx, axes])
+    got = np.asarray(fastmath.arctan2(jnp.asarray(yx[:, 0]), jnp.asarray(yx[:, 1])))
+    want = np.arctan2(yx[:, 0].astype(np.float64), yx[:, 1].astype(np.float64))
+    assert np.max(np.abs(got - want)) < 5e-7
+    # float64 defers to jnp.arctan2
+    with jax.enable_x64(True):
+        y64, x64 = jnp.asarray(yx[:, 0], jnp.float64), jnp.asarray(yx[:, 1], jnp.float64)
+        np.testing.assert_array_equal(fastmath.arctan2(y64, x64), jnp.arctan2(y64, x64))
+
+
 def test_sample_motion_equals_propagate():
     rng = np.random.default_rng(1)
     n = 300

@@ -83,7 +83,11 @@ def circle_conic_entries(r1: list, r2: list, r3: list, t: list, radius_m: Array)
         for i in range(3)
         for j in range(i, 3)
     }
-    # normalize_conic, written out.
+    return _normalize_entries(c)
+
+
+def _normalize_entries(c: dict) -> dict:
+    """``normalize_conic`` on the entries ``{(i, j): C_ij, i <= j}``, written out."""
     sq = (
         c[0, 0] ** 2
         + c[1, 1] ** 2
@@ -93,6 +97,16 @@ def circle_conic_entries(r1: list, r2: list, r3: list, t: list, radius_m: Array)
     eps = _eps(c[0, 0])
     scale = jnp.where(c[0, 0] + c[1, 1] >= 0.0, 1.0, -1.0) / jnp.sqrt(jnp.maximum(sq, eps**2))
     return {key: value * scale for key, value in c.items()}
+
+
+def pixel_conic_entries(entries: dict, intrinsics: Array) -> dict:
+    """``pixel_conic`` on entries (``K^-T C_n K^-1``, normalised), scalar by scalar."""
+    k_inv = camera.inverse_intrinsics(intrinsics)
+    m = [[k_inv[i, j] for j in range(3)] for i in range(3)]
+    full = [[entries[min(i, j), max(i, j)] for j in range(3)] for i in range(3)]
+    cm = [[sum(full[k][q] * m[q][j] for q in range(3)) for j in range(3)] for k in range(3)]
+    out = {(i, j): sum(m[k][i] * cm[k][j] for k in range(3)) for i in range(3) for j in range(i, 3)}
+    return _normalize_entries(out)
 
 
 def conic_from_entries(entries: dict) -> Array:
@@ -131,9 +145,25 @@ def conic_to_ellipse(conic: Array) -> tuple[Ellipse, Array]:
       meaningless.
     """
     c = normalize_conic(conic)
-    a, b, cc, d, e, f = c[0, 0], c[0, 1], c[1, 1], c[0, 2], c[1, 2], c[2, 2]
+    (x0, y0, major, minor, theta), valid = ellipse_from_entries(
+        {(i, j): c[i, j] for i in range(3) for j in range(i, 3)}
+    )
+    ellipse = Ellipse(
+        center_px=jnp.stack([x0, y0]),
+        semi_axes_px=jnp.stack([major, minor]),
+        angle_rad=theta,
+    )
+    return ellipse, valid
+
+
+def ellipse_from_entries(entries: dict) -> tuple[tuple, Array]:
+    """``conic_to_ellipse`` of a NORMALISED conic given by its entries ``{(i, j): C_ij,
+    i <= j}``, on scalars: ``((x0, y0, major, minor, angle), is_ellipse)``."""
+    e_ = entries
+    a, b, cc, d, e, f = e_[0, 0], e_[0, 1], e_[1, 1], e_[0, 2], e_[1, 2], e_[2, 2]
+    eps = _eps(a)
     det2 = a * cc - b * b
-    ok_det = det2 > 1e3 * _eps(c) * (a * a + cc * cc + 2 * b * b)
+    ok_det = det2 > 1e3 * eps * (a * a + cc * cc + 2 * b * b)
     det_safe = jnp.where(ok_det, det2, 1.0)
     x0 = (b * e - cc * d) / det_safe
     y0 = (b * d - a * e) / det_safe
@@ -149,17 +179,12 @@ def conic_to_ellipse(conic: Array) -> tuple[Ellipse, Array]:
     major = jnp.sqrt(-f0_safe / lam_small_safe)
     minor = jnp.sqrt(-f0_safe / lam_big_safe)
     # Robust major-axis angle (a + c > 0 after normalisation): atan2(-2b, c - a) / 2.
-    is_round = (jnp.abs(b) + jnp.abs(cc - a)) <= 10 * _eps(c)
+    is_round = (jnp.abs(b) + jnp.abs(cc - a)) <= 10 * eps
     num = jnp.where(is_round, 0.0, -2.0 * b)
     den = jnp.where(is_round, 1.0, cc - a)
-    theta = 0.5 * jnp.arctan2(num, den)
+    theta = 0.5 * fastmath.arctan2(num, den)
     theta = jnp.where(theta >= 0.5 * jnp.pi, theta - jnp.pi, theta)
-    ellipse = Ellipse(
-        center_px=jnp.stack([x0, y0]),
-        semi_axes_px=jnp.stack([major, minor]),
-        angle_rad=theta,
-    )
-    return ellipse, valid
+    return (x0, y0, major, minor, theta), valid
 
 
 def ellipse_to_conic(ellipse: Ellipse) -> Array:

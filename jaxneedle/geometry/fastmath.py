@@ -9,7 +9,8 @@ float32 polynomials instead, elementwise multiply-adds, selects and at most one 
 * ``sin_cos``: ``sinf`` / ``cosf``, Cody-Waite reduction by pi / 2 and minimax
   polynomials on [-pi/4, pi/4], about 1 ulp for |x| < 8192;
 * ``arccos``: ``acosf`` (via ``asinf``);
-* ``atan_over``: ``atanf(t) / t``, the factor of a quaternion logarithm;
+* ``atan_over``: ``atanf(t) / t``, the factor of a quaternion logarithm, and
+  ``arctan2`` built on it;
 
 and ``first_argmax``, ``jnp.argmax`` as two plain reductions (any dtype): XLA:CPU runs
 argmax's variadic (value, index) reduction as a scalar loop; ``weighted_outer_sum``, a
@@ -97,6 +98,20 @@ def atan_over(t: Array) -> Array:
     ratio_small = 1.0 + z * _poly(z, _ATAN_COEFFS)  # atan(t) / t for t <= tan(pi / 8)
     t_safe = jnp.where(mid, t, 1.0)
     return jnp.where(mid, (0.25 * jnp.pi + atan_x) / t_safe, ratio_small)
+
+
+def arctan2(y: Array, x: Array) -> Array:
+    """``jnp.arctan2(y, x)`` from ``atan_over`` for float32 (0 at the origin; +pi, not
+    -pi, for y = -0.0 and x < 0); ``jnp.arctan2`` for other dtypes."""
+    if jnp.result_type(y, x) != jnp.float32:
+        return jnp.arctan2(y, x)
+    ax, ay = jnp.abs(x), jnp.abs(y)
+    big = jnp.maximum(ax, ay)
+    t = jnp.where(big > 0.0, jnp.minimum(ax, ay) / jnp.where(big > 0.0, big, 1.0), 0.0)
+    a = t * atan_over(t)  # in [0, pi / 4]
+    a = jnp.where(ay > ax, 0.5 * jnp.pi - a, a)
+    a = jnp.where(x < 0.0, jnp.pi - a, a)
+    return jnp.where(y < 0.0, -a, a)
 
 
 def first_argmax(v: Array) -> Array:

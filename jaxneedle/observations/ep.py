@@ -27,7 +27,7 @@ from jax import Array
 from jaxneedle.geometry import conic, ellipse_fit
 from jaxneedle.observations.densities import LOG_2PI
 from jaxneedle.observations.params import ObsParams
-from jaxneedle.observations.view import NeedleView
+from jaxneedle.observations.view import NeedleView, conic_entries
 from jaxneedle.types import Frame, Scene
 
 NOT_ELLIPSE_LOG_LIKELIHOOD = -50.0
@@ -90,27 +90,27 @@ def prepare_ep(frame: Frame, params: ObsParams) -> EllipseFeatures:
 
 def wrap_half_pi(angle_rad: Array) -> Array:
     """Wrap an axis-angle difference into [-pi/2, pi/2) (an ellipse's axis has period pi)."""
-    return jnp.mod(angle_rad + 0.5 * jnp.pi, jnp.pi) - 0.5 * jnp.pi
+    shifted = angle_rad + 0.5 * jnp.pi  # mod(shifted, pi) via floor (no fmod call)
+    return shifted - jnp.pi * jnp.floor(shifted / jnp.pi) - 0.5 * jnp.pi
 
 
 def ep_log_likelihood(
     view: NeedleView, feats: EllipseFeatures, scene: Scene, params: ObsParams
 ) -> Array:
-    def one_camera(con_n, k, obs, whitening, log_norm, ok):
-        ell, is_ell = conic.conic_to_ellipse(conic.pixel_conic(con_n, k))
-        res = obs - _as_vector(ell)
-        res = res.at[4].set(wrap_half_pi(res[4]))
-        ll = -0.5 * jnp.sum((whitening @ res) ** 2) + log_norm
-        ll = jnp.where(is_ell, ll, NOT_ELLIPSE_LOG_LIKELIHOOD)
-        return jnp.where(ok, ll, 0.0)
+    """Sum over cameras of ``log N(fitted; particle's ellipse, S)``.
 
-    return jnp.sum(
-        jax.vmap(one_camera)(
-            view.conic_normalized,
-            scene.intrinsics,
-            feats.params,
-            feats.whitening,
-            feats.log_norm,
-            feats.ok,
-        )
-    )
+    Scalar by scalar with a Python loop over the cameras (the pixel conic, its ellipse
+    and the whitened residual written out): elementwise under ``vmap``, where the
+    (3, 3) and (5, 5) products and their small reductions were several times slower on
+    the CPU."""
+    total = jnp.zeros((), feats.log_norm.dtype)
+    for c in range(feats.params.shape[0]):
+        pix = conic.pixel_conic_entries(conic_entries(view, c), scene.intrinsics[c])
+        predicted, is_ell = conic.ellipse_from_entries(pix)
+        res = [feats.params[c, i] - predicted[i] for i in range(5)]
+        res[4] = wrap_half_pi(res[4])
+        w = feats.whitening[c]
+        quad = sum(sum(w[i, j] * res[j] for j in range(5)) ** 2 for i in range(5))
+        ll = jnp.where(is_ell, -0.5 * quad + feats.log_norm[c], NOT_ELLIPSE_LOG_LIKELIHOOD)
+        total = total + jnp.where(feats.ok[c], ll, 0.0)
+    return total

@@ -24,7 +24,6 @@ large on a curved arc.
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 from jax import Array
 
@@ -102,17 +101,33 @@ def fps_body_log_likelihood(
     view: NeedleView, body_px: Array, body_valid: Array, scene: Scene, params: ObsParams
 ) -> Array:
     """Gaussian point terms of body points ALREADY in arc order (``order_along_arc``),
-    each with variance ``sigma^2 + (registration std * |d pixel / d angle|)^2``."""
+    each with variance ``sigma^2 + (registration std * |d pixel / d angle|)^2``.
+
+    ``slot_pixels`` and ``densities.gaussian_2d_var`` written out scalar by scalar,
+    with Python loops over cameras and slots (elementwise under ``vmap``, see
+    ``view.needle_view``; the array form's sums over the 2 pixel coordinates were
+    reductions several times slower on the CPU)."""
     angles = registered_angles(body_valid, scene.arc_rad)  # (C, M)
     spread = registration_std_rad(body_valid, scene.arc_rad)  # (C, M)
-
-    def one_camera(rot, ctr, k, ang):
-        return slot_pixels(rot, ctr, k, scene.radius_m, ang)
-
-    pred, d_px = jax.vmap(one_camera)(view.rotation_cam, view.center_cam, scene.intrinsics, angles)
-    var = params.sigma_px[:, None] ** 2 + spread**2 * jnp.sum(d_px**2, axis=-1)
-    ll = densities.gaussian_2d_var(body_px - pred, var)
-    return jnp.sum(jnp.where(body_valid, ll, 0.0))
+    r = scene.radius_m
+    total = jnp.zeros((), body_px.dtype)
+    for c in range(body_px.shape[0]):
+        rot, ctr, k = view.rotation_cam[c], view.center_cam[c], scene.intrinsics[c]
+        sigma2 = params.sigma_px[c] ** 2
+        for m in range(body_px.shape[1]):
+            rc, rs = r * jnp.cos(angles[c, m]), r * jnp.sin(angles[c, m])
+            p = [rot[i, 0] * rc + rot[i, 1] * rs + ctr[i] for i in range(3)]
+            t = [rot[i, 1] * rc - rot[i, 0] * rs for i in range(3)]  # d p / d angle
+            z = jnp.where(p[2] > camera.MIN_DEPTH_M, p[2], 1.0)
+            x, y = p[0] / z, p[1] / z
+            dx, dy = (t[0] - x * t[2]) / z, (t[1] - y * t[2]) / z
+            du, dv = k[0, 0] * dx + k[0, 1] * dy, k[1, 1] * dy
+            var = sigma2 + spread[c, m] ** 2 * (du * du + dv * dv)
+            ru = body_px[c, m, 0] - (k[0, 0] * x + k[0, 1] * y + k[0, 2])
+            rv = body_px[c, m, 1] - (k[1, 1] * y + k[1, 2])
+            ll = -0.5 * (ru * ru + rv * rv) / var - densities.LOG_2PI - jnp.log(var)
+            total = total + jnp.where(body_valid[c, m], ll, 0.0)
+    return total
 
 
 def reference_body_std_px(
