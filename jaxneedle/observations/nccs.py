@@ -11,6 +11,11 @@ correlation has a closed form that needs no per-particle image:
 centres, computed once per frame), ``sum R = S 2 pi w^2`` and
 ``sum R^2 = pi w^2 sum_kl exp(-|s_k - s_l|^2 / (4 w^2))``.  ``render_splats`` renders
 the same image explicitly (tests check the two agree; plots use it).
+
+On the CPU the per-frame part (the blur as shifted sums, a ``corner_stack`` that gives a
+bilinear sample's four pixels in one gather) is materialised once per frame, and the
+per-particle part is written out over cameras, splats and splat pairs, so that under
+``vmap`` it is elementwise over the particles (4-5x faster than array code).
 """
 
 from __future__ import annotations
