@@ -211,8 +211,11 @@ def test_fps_reference_is_the_peak_for_a_needle_facing_the_camera(x64):
     view = needle_view(jnp.asarray([0.003, 0.001, 0.15]), jnp.eye(3), scene)
     valid = jnp.asarray([[True, True, True]])
     angles = fps.registered_angles(valid, scene.arc_rad)
-    slots_px, d_px = fps.slot_pixels(
-        view.rotation_cam[0], view.center_cam[0], scene.intrinsics[0], scene.radius_m, angles[0]
+    slots_px, d_px = (
+        jnp.stack(a, axis=-1)
+        for a in jax.vmap(fps.slot_pixel, in_axes=(None, None, None, None, 0))(
+            view.rotation_cam[0], view.center_cam[0], scene.intrinsics[0], scene.radius_m, angles[0]
+        )
     )
     np.testing.assert_allclose(np.linalg.norm(d_px, axis=1), 500.0 * 0.012 / 0.15, rtol=1e-12)
     params = default_obs_params(1, 0.7, dtype=jnp.float64)

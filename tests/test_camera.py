@@ -233,3 +233,17 @@ def test_projection_gradients_match_finite_differences(x64):
             got = np.asarray(jac(jnp.asarray(pose), *args))
             assert np.all(np.isfinite(got))
             np.testing.assert_allclose(got, fd, rtol=0, atol=1e-6 * scale)
+
+
+def test_project_components_equals_project():
+    """The scalar form (three components in, [u, v] out) is ``project``, behind the
+    camera included."""
+    rng = np.random.default_rng(8)
+    pts = rng.normal(size=(500, 3)) * [0.05, 0.05, 0.1] + [0.0, 0.0, 0.05]
+    pts[:5, 2] = [-0.1, 0.0, 1e-7, -1e-9, 0.2]
+    K = jnp.asarray([[600.0, 0.4, 320.0], [0.0, 590.0, 240.0], [0.0, 0.0, 1.0]], jnp.float32)
+    p = jnp.asarray(pts, jnp.float32)
+    want_px, want_front = camera.project(p, K)
+    got_px, got_front = camera.project_components([p[:, 0], p[:, 1], p[:, 2]], K)
+    np.testing.assert_array_equal(np.stack(got_px, axis=-1), want_px)
+    np.testing.assert_array_equal(got_front, want_front)

@@ -37,6 +37,18 @@ def project(points_cam: Array, intrinsics: Array) -> tuple[Array, Array]:
     return jnp.stack([u, v], axis=-1), in_front
 
 
+def project_components(point_cam: list, intrinsics: Array) -> tuple[list, Array]:
+    """``project`` of one camera-frame point given as three scalars: ``([u, v],
+    in_front)``.  Written on components so that, vmapped over particles, it stays
+    elementwise on (N,) arrays (no stack of a trailing (3,) or (2,) axis)."""
+    z = point_cam[2]
+    front = z > MIN_DEPTH_M
+    z_safe = jnp.where(front, z, 1.0)
+    x, y = point_cam[0] / z_safe, point_cam[1] / z_safe
+    k = intrinsics
+    return [k[0, 0] * x + k[0, 1] * y + k[0, 2], k[1, 1] * y + k[1, 2]], front
+
+
 def project_ref(points_ref: Array, intrinsics: Array, extrinsics: Array) -> tuple[Array, Array]:
     """Project (..., 3) reference-frame points into one camera."""
     return project(to_camera(points_ref, extrinsics), intrinsics)

@@ -354,20 +354,14 @@ def _arc_search(
     r1 = [radius_m * rotation_cam_needle[i, 0] for i in range(3)]
     r2 = [radius_m * rotation_cam_needle[i, 1] for i in range(3)]
     t = [center_cam_m[i] for i in range(3)]
-    k00, k01, k02 = intrinsics[0, 0], intrinsics[0, 1], intrinsics[0, 2]
-    k11, k12 = intrinsics[1, 1], intrinsics[1, 2]
+    k00, k01, k11 = intrinsics[0, 0], intrinsics[0, 1], intrinsics[1, 1]
 
     def circle_point(sin_phi, cos_phi):
         return [cos_phi * r1[i] + sin_phi * r2[i] + t[i] for i in range(3)]
 
-    def pixel(p):  # camera.project, on components
-        z = jnp.where(p[2] > camera.MIN_DEPTH_M, p[2], 1.0)
-        x, y = p[0] / z, p[1] / z
-        return k00 * x + k01 * y + k02, k11 * y + k12
-
     def arc_pixel(phi):
         sin_phi, cos_phi = fastmath.sin_cos(phi)
-        return pixel(circle_point(sin_phi, cos_phi))
+        return camera.project_components(circle_point(sin_phi, cos_phi), intrinsics)[0]
 
     step_scale = arc_rad / (num_coarse - 1)
     angles = jnp.linspace(0.0, 1.0, num_coarse) * arc_rad
@@ -381,7 +375,7 @@ def _arc_search(
         dp_cam = [-sin_phi * r1[i] + cos_phi * r2[i] for i in range(3)]
         ddp_cam = [t[i] - p_cam[i] for i in range(3)]  # second derivative
         z = jnp.where(p_cam[2] > camera.MIN_DEPTH_M, p_cam[2], 1.0)
-        u, v = pixel(p_cam)
+        u, v = camera.project_components(p_cam, intrinsics)[0]
         # First and second derivatives of (x/z, y/z) w.r.t. phi.
         dx = (dp_cam[0] * z - p_cam[0] * dp_cam[2]) / (z * z)
         dy = (dp_cam[1] * z - p_cam[1] * dp_cam[2]) / (z * z)

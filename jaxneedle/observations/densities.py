@@ -13,11 +13,6 @@ def gaussian_2d(residual_px: Array, sigma_px: Array) -> Array:
     return -0.5 * jnp.sum(residual_px**2, axis=-1) / sigma_px**2 - LOG_2PI - 2 * jnp.log(sigma_px)
 
 
-def gaussian_2d_var(residual_px: Array, var_px2: Array) -> Array:
-    """log N(residual; 0, var I_2) for (..., 2) residuals and (...) variances (px^2)."""
-    return -0.5 * jnp.sum(residual_px**2, axis=-1) / var_px2 - LOG_2PI - jnp.log(var_px2)
-
-
 def gaussian_1d(distance_px: Array, sigma_px: Array) -> Array:
     """log N(distance; 0, sigma^2) for a distance normal to the needle curve."""
     return -0.5 * distance_px**2 / sigma_px**2 - 0.5 * LOG_2PI - jnp.log(sigma_px)

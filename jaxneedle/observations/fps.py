@@ -28,7 +28,6 @@ import jax.numpy as jnp
 from jax import Array
 
 from jaxneedle.geometry import camera
-from jaxneedle.needle import needle_points
 from jaxneedle.observations import densities
 from jaxneedle.observations.params import ObsParams
 from jaxneedle.observations.view import NeedleView
@@ -79,22 +78,22 @@ def registration_std_rad(body_valid: Array, arc_rad: Array) -> Array:
     return arc_rad * jnp.sqrt(var)
 
 
-def slot_pixels(
-    rotation_cam: Array, center_cam: Array, intrinsics: Array, radius_m: Array, angles: Array
-) -> tuple[Array, Array]:
-    """Pixels (M, 2) of the needle points at ``angles`` (M,) in one camera, and their
-    derivatives with respect to the angle (M, 2) (px / rad)."""
-    pts = needle_points(radius_m, angles) @ rotation_cam.T + center_cam
-    px, _ = camera.project(pts, intrinsics)
-    zero = jnp.zeros_like(angles)
-    tangent = radius_m * jnp.stack([-jnp.sin(angles), jnp.cos(angles), zero], axis=-1)
-    t_cam = tangent @ rotation_cam.T
-    z = pts[:, 2]
-    z_safe = jnp.where(z > camera.MIN_DEPTH_M, z, 1.0)
-    dx = (t_cam[:, 0] - pts[:, 0] / z_safe * t_cam[:, 2]) / z_safe
-    dy = (t_cam[:, 1] - pts[:, 1] / z_safe * t_cam[:, 2]) / z_safe
+def slot_pixel(
+    rotation_cam: Array, center_cam: Array, intrinsics: Array, radius_m: Array, angle: Array
+) -> tuple[list, list]:
+    """Pixel ``[u, v]`` of the needle point at ``angle`` (a scalar) in one camera, and its
+    derivative ``[du, dv]`` with respect to the angle (px / rad), on scalars (vmap it for
+    several angles)."""
+    rc, rs = radius_m * jnp.cos(angle), radius_m * jnp.sin(angle)
+    rot = rotation_cam
+    p = [rot[i, 0] * rc + rot[i, 1] * rs + center_cam[i] for i in range(3)]
+    t = [rot[i, 1] * rc - rot[i, 0] * rs for i in range(3)]  # d p / d angle
+    px, _ = camera.project_components(p, intrinsics)
+    z = jnp.where(p[2] > camera.MIN_DEPTH_M, p[2], 1.0)
+    x, y = p[0] / z, p[1] / z
+    dx, dy = (t[0] - x * t[2]) / z, (t[1] - y * t[2]) / z
     k = intrinsics
-    return px, jnp.stack([k[0, 0] * dx + k[0, 1] * dy, k[1, 1] * dy], axis=-1)
+    return px, [k[0, 0] * dx + k[0, 1] * dy, k[1, 1] * dy]
 
 
 def fps_body_log_likelihood(
@@ -103,28 +102,24 @@ def fps_body_log_likelihood(
     """Gaussian point terms of body points ALREADY in arc order (``order_along_arc``),
     each with variance ``sigma^2 + (registration std * |d pixel / d angle|)^2``.
 
-    ``slot_pixels`` and ``densities.gaussian_2d_var`` written out scalar by scalar,
-    with Python loops over cameras and slots (elementwise under ``vmap``, see
-    ``view.needle_view``; the array form's sums over the 2 pixel coordinates were
-    reductions several times slower on the CPU)."""
+    Scalar by scalar (``slot_pixel``), with Python loops over cameras and slots:
+    elementwise under ``vmap`` (see ``view.needle_view``; the array form's sums over the
+    2 pixel coordinates were reductions several times slower on the CPU)."""
     angles = registered_angles(body_valid, scene.arc_rad)  # (C, M)
     spread = registration_std_rad(body_valid, scene.arc_rad)  # (C, M)
-    r = scene.radius_m
     total = jnp.zeros((), body_px.dtype)
     for c in range(body_px.shape[0]):
-        rot, ctr, k = view.rotation_cam[c], view.center_cam[c], scene.intrinsics[c]
         sigma2 = params.sigma_px[c] ** 2
         for m in range(body_px.shape[1]):
-            rc, rs = r * jnp.cos(angles[c, m]), r * jnp.sin(angles[c, m])
-            p = [rot[i, 0] * rc + rot[i, 1] * rs + ctr[i] for i in range(3)]
-            t = [rot[i, 1] * rc - rot[i, 0] * rs for i in range(3)]  # d p / d angle
-            z = jnp.where(p[2] > camera.MIN_DEPTH_M, p[2], 1.0)
-            x, y = p[0] / z, p[1] / z
-            dx, dy = (t[0] - x * t[2]) / z, (t[1] - y * t[2]) / z
-            du, dv = k[0, 0] * dx + k[0, 1] * dy, k[1, 1] * dy
+            (u, v), (du, dv) = slot_pixel(
+                view.rotation_cam[c],
+                view.center_cam[c],
+                scene.intrinsics[c],
+                scene.radius_m,
+                angles[c, m],
+            )
             var = sigma2 + spread[c, m] ** 2 * (du * du + dv * dv)
-            ru = body_px[c, m, 0] - (k[0, 0] * x + k[0, 1] * y + k[0, 2])
-            rv = body_px[c, m, 1] - (k[1, 1] * y + k[1, 2])
+            ru, rv = body_px[c, m, 0] - u, body_px[c, m, 1] - v
             ll = -0.5 * (ru * ru + rv * rv) / var - densities.LOG_2PI - jnp.log(var)
             total = total + jnp.where(body_valid[c, m], ll, 0.0)
     return total

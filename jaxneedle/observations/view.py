@@ -50,8 +50,8 @@ def needle_view(position: Array, rotation: Array, scene: Scene) -> NeedleView:
         tail_c = [r * rot_c[i][0] + ctr_c[i] for i in range(3)]
         tip_c = [tip_x * rot_c[i][0] + tip_y * rot_c[i][1] + ctr_c[i] for i in range(3)]
         k = scene.intrinsics[c]
-        tail_px, tail_front = _project(tail_c, k)
-        tip_px, tip_front = _project(tip_c, k)
+        tail_px, tail_front = camera.project_components(tail_c, k)
+        tip_px, tip_front = camera.project_components(tip_c, k)
         in_front = (ctr_c[2] > camera.MIN_DEPTH_M) & tail_front & tip_front
         con = conic.circle_conic_entries(
             [rot_c[i][0] for i in range(3)],
@@ -91,13 +91,3 @@ def conic_entries(view: NeedleView, camera_index: int) -> dict:
         return entries[camera_index]
     con = view.conic_normalized[camera_index]
     return {(i, j): con[i, j] for i in range(3) for j in range(i, 3)}
-
-
-def _project(point_cam: list, intrinsics: Array) -> tuple[list, Array]:
-    """``camera.project`` of one camera-frame point given as three scalars."""
-    z = point_cam[2]
-    front = z > camera.MIN_DEPTH_M
-    z_safe = jnp.where(front, z, 1.0)
-    x, y = point_cam[0] / z_safe, point_cam[1] / z_safe
-    k = intrinsics
-    return [k[0, 0] * x + k[0, 1] * y + k[0, 2], k[1, 1] * y + k[1, 2]], front
