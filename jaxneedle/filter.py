@@ -23,7 +23,7 @@ from jaxneedle import estimate as estimate_lib
 from jaxneedle import motion, resampling
 from jaxneedle.chunked import vmap_in_chunks
 from jaxneedle.geometry import so3
-from jaxneedle.observations import presets
+from jaxneedle.observations import densities, fps, presets
 from jaxneedle.observations.params import ObsParams
 from jaxneedle.types import Frame, Scene
 
@@ -232,8 +232,6 @@ def reference_log_likelihood(
     mixture included).  Under the noise model the log-likelihood at the true pose is
     this minus half a chi-square with one degree of freedom per residual coordinate.
     """
-    from jaxneedle.observations import densities
-
     ref = jnp.zeros((), obs.sigma_px.dtype)
     sigma = obs.sigma_px
     log_area = jnp.log(scene.image_size[:, 0] * scene.image_size[:, 1])
@@ -250,8 +248,6 @@ def reference_log_likelihood(
         if model.tip_as_body:
             body_valid = jnp.concatenate([body_valid, frame.tip_valid[:, None]], axis=1)
         if model.body == "fps":
-            from jaxneedle.observations import fps
-
             # (C, M): the ranks of the valid points, 1..m, do not depend on their order.
             std = fps.reference_body_std_px(
                 frame.tail_px,

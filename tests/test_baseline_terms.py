@@ -340,8 +340,30 @@ def test_nccs_closed_form_equals_the_ncc_of_the_rendered_image(x64):
     np.testing.assert_allclose(rendered, render_np(integer), rtol=1e-12)
 
 
+def _four_read_bilinear(image, px):
+    """Bilinear sample of an (H, W) image at (K, 2) pixels, zero outside: four gathers,
+    one per corner (the form ``nccs`` used before its corner stack)."""
+    h, w = image.shape
+    x, y = px[:, 0], px[:, 1]
+    x0, y0 = jnp.floor(x), jnp.floor(y)
+    fx, fy = x - x0, y - y0
+
+    def at(xi, yi):
+        inside = (xi >= 0) & (xi <= w - 1) & (yi >= 0) & (yi <= h - 1)
+        xc = jnp.clip(xi, 0, w - 1).astype(jnp.int32)
+        yc = jnp.clip(yi, 0, h - 1).astype(jnp.int32)
+        return jnp.where(inside, image[yc, xc], 0.0)
+
+    return (
+        at(x0, y0) * (1 - fx) * (1 - fy)
+        + at(x0 + 1, y0) * fx * (1 - fy)
+        + at(x0, y0 + 1) * (1 - fx) * fy
+        + at(x0 + 1, y0 + 1) * fx * fy
+    )
+
+
 def test_nccs_corner_gather_equals_the_four_pixel_bilinear_sample():
-    """One gather from ``corner_stack`` gives ``bilinear``'s four-read sample, at the
+    """One gather from ``corner_stack`` gives the four-read bilinear sample, at the
     borders and outside the image (zero) too."""
     from jaxneedle.observations import nccs
 
@@ -357,6 +379,6 @@ def test_nccs_corner_gather_equals_the_four_pixel_bilinear_sample():
     corners = nccs.corner_stack(image)
     assert corners.shape == (10, 14, 4)
     got = nccs.bilinear_from_corners(corners, jnp.asarray(px))
-    want = nccs.bilinear(image, jnp.asarray(px))
+    want = _four_read_bilinear(image, jnp.asarray(px))
     np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
     assert np.all(np.asarray(got)[-2:] == 0.0)

@@ -84,30 +84,9 @@ def prepare_nccs(frame: Frame, params: ObsParams) -> NccFeatures:
     )
 
 
-def bilinear(image: Array, px: Array) -> Array:
-    """Sample an (H, W) image at (K, 2) pixel positions (x, y); zero outside."""
-    h, w = image.shape
-    x, y = px[:, 0], px[:, 1]
-    x0, y0 = jnp.floor(x), jnp.floor(y)
-    fx, fy = x - x0, y - y0
-
-    def at(xi, yi):
-        inside = (xi >= 0) & (xi <= w - 1) & (yi >= 0) & (yi <= h - 1)
-        xc = jnp.clip(xi, 0, w - 1).astype(jnp.int32)
-        yc = jnp.clip(yi, 0, h - 1).astype(jnp.int32)
-        return jnp.where(inside, image[yc, xc], 0.0)
-
-    return (
-        at(x0, y0) * (1 - fx) * (1 - fy)
-        + at(x0 + 1, y0) * fx * (1 - fy)
-        + at(x0, y0 + 1) * (1 - fx) * fy
-        + at(x0 + 1, y0 + 1) * fx * fy
-    )
-
-
 def corner_stack(image: Array) -> Array:
-    """(H + 1, W + 1, 4): at [y0 + 1, x0 + 1] the four pixels ``bilinear`` reads for a
-    point in the cell (x0, y0), (x0 + 1, y0), (x0, y0 + 1), (x0 + 1, y0 + 1), zero
+    """(H + 1, W + 1, 4): at [y0 + 1, x0 + 1] the four pixels a bilinear sample reads
+    for a point in the cell (x0, y0), (x0 + 1, y0), (x0, y0 + 1), (x0 + 1, y0 + 1), zero
     outside the image.  Built once per frame, it turns a sample's four gathers into
     one."""
     p = jnp.pad(image, 1)
@@ -115,8 +94,8 @@ def corner_stack(image: Array) -> Array:
 
 
 def bilinear_from_corners(corners: Array, px: Array) -> Array:
-    """``bilinear(image, px)`` from ``corners = corner_stack(image)``: one gather per
-    sample."""
+    """Bilinear samples of an (H, W) image at (K, 2) pixel positions (x, y), zero
+    outside, from ``corners = corner_stack(image)``: one gather per sample."""
     h1, w1 = corners.shape[0], corners.shape[1]
     x, y = px[:, 0], px[:, 1]
     x0, y0 = jnp.floor(x), jnp.floor(y)
