@@ -8,6 +8,7 @@ fixed-size chunks of frames, so sequences of different lengths reuse the executa
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 import time
@@ -17,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxneedle import contract, initialise
+from jaxneedle import contract, initialise, sharding
 from jaxneedle import filter as pf
 from jaxneedle.contract import Sequence, TrackResult
 from jaxneedle.motion import default_motion_std
@@ -469,6 +470,17 @@ def _run_batch_impl(states, frames, masks, scenes, params, config):
 _run_batch = jax.jit(_run_batch_impl, static_argnames=("config",))
 
 
+def _run_batch_sharded_impl(states, frames, masks, scenes, params, config, mesh):
+    def per_device(batched, p):
+        return _run_batch_impl(*batched, p, config)
+
+    return sharding.map_batch(per_device, mesh)((states, frames, masks, scenes), params)
+
+
+# One executable per (config, mesh): every device runs the scan on its own slice.
+_run_batch_sharded = jax.jit(_run_batch_sharded_impl, static_argnames=("config", "mesh"))
+
+
 def track_batch(
     sequences,
     model: str | presets.ObservationModel = "2pt+em",
@@ -490,7 +502,8 @@ def track_batch(
     must have the same number of cameras.  Sequence ``b`` uses seed ``seed + b``.
     With several devices (``devices``, default all of ``jax.devices()``) the batch is
     sharded over them (``jax.sharding``, see ``jaxneedle.sharding``; a batch that does
-    not divide evenly is padded); results equal the single-device run to float32
+    not divide evenly is padded), and each device runs its slice on its own, with no
+    communication (``jax.shard_map``); results equal the single-device run to float32
     round-off.  ``seconds_per_frame`` is the batch wall time divided by the total number
     of frames.  The batch runs as one ``lax.scan`` over time of ``filter.step_batch``:
     resampling is computed for every sequence on every frame (under ``vmap`` its
@@ -503,6 +516,9 @@ def track_batch(
     num_cams = {s.num_cameras for s in seqs}
     if len(num_cams) != 1:
         raise ValueError(f"sequences: expected the same number of cameras, got {sorted(num_cams)}")
+    devices = list(jax.devices() if devices is None else devices)
+    if not devices:
+        raise ValueError("devices: expected at least one device, got none")
     opts = make_options(
         seqs[0].num_cameras,
         model,
@@ -542,9 +558,11 @@ def track_batch(
         return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *xs)
 
     states, frames, masks, scenes = stack(states), stack(frames), stack(masks), stack(scenes)
-    from jaxneedle import sharding
-
     states, frames, masks, scenes = sharding.shard_batch((states, frames, masks, scenes), devices)
+    if len(devices) > 1:
+        run_chunk = functools.partial(_run_batch_sharded, mesh=sharding.batch_mesh(devices))
+    else:
+        run_chunk = _run_batch
     jax.block_until_ready(states)
     n_chunks = total // chunk_size
     infos = []
@@ -552,7 +570,7 @@ def track_batch(
     for i in range(n_chunks):
         sl = slice(i * chunk_size, (i + 1) * chunk_size)
         fr = jax.tree_util.tree_map(lambda a, sl=sl: a[:, sl], frames)
-        states, info = _run_batch(states, fr, masks[:, sl], scenes, opts.params, opts.config)
+        states, info = run_chunk(states, fr, masks[:, sl], scenes, opts.params, opts.config)
         if start is None:  # the first chunk compiles; time from its end
             jax.block_until_ready(info)
             start = time.perf_counter()
@@ -565,7 +583,7 @@ def track_batch(
         fr = jax.tree_util.tree_map(lambda a: a[:, :chunk_size], frames)
         start = time.perf_counter()
         jax.block_until_ready(
-            _run_batch(states, fr, masks[:, :chunk_size], scenes, opts.params, opts.config)
+            run_chunk(states, fr, masks[:, :chunk_size], scenes, opts.params, opts.config)
         )
         elapsed = time.perf_counter() - start
         timed_chunks = 1

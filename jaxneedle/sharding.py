@@ -1,10 +1,14 @@
 """Spreading a batch of sequences over devices with ``jax.sharding``.
 
 The leading (batch) axis of every array is split over a 1-D ``Mesh`` whose one axis
-is named ``"batch"`` (``NamedSharding(mesh, PartitionSpec("batch"))``); the jitted,
-vmapped filter then runs each device's slice of the batch on that device (the
-sequences are independent, so XLA inserts no communication).  With one device this
-is a no-op.
+is named ``"batch"`` (``NamedSharding(mesh, PartitionSpec("batch"))``), and
+``map_batch`` runs the filter on each device's slice of the batch with
+``jax.shard_map``.  The sequences are independent, so the devices never talk: each
+one runs its own scan and takes its own decisions (skip an all-padding frame,
+re-initialise a lost track) on its own slice.  Under a plain ``jit`` of the whole
+batch those decisions are ``jnp.any`` over the global batch, an all-reduce on every
+frame (on 2 simulated CPU devices that made ``track_batch`` 0.7x as fast as on one).
+With one device both are no-ops.
 
 A batch whose size B is not a multiple of the device count D is padded to the next
 multiple with copies of its last element, so every device gets the same share; the
@@ -63,6 +67,20 @@ def _pad_leading(a, total: int):
         return a
     tail = jnp.repeat(a[-1:], extra, axis=0)
     return jnp.concatenate([a, tail], axis=0)
+
+
+def map_batch(fn, mesh: Mesh):
+    """``fn(batched, replicated)`` run on every device of ``mesh`` for its slice of the
+    leading axis of ``batched`` (``replicated`` is given whole to every device).
+
+    ``fn`` must treat the elements of the batch independently (no reduction across the
+    batch that changes a value); then the result equals ``fn`` on the whole batch, and
+    the mapped function has no cross-device communication.  Its output is sharded
+    like ``batched``.  (``check_vma=False``: ``fn``'s ``lax.cond``s take per-device
+    predicates, which the varying-axis checker would reject.)
+    """
+    batch, whole = PartitionSpec("batch"), PartitionSpec()
+    return jax.shard_map(fn, mesh=mesh, in_specs=(batch, whole), out_specs=batch, check_vma=False)
 
 
 def shard_batch(tree, devices=None):

@@ -30,7 +30,7 @@ _SCRIPT = textwrap.dedent(
     import json, sys
     import jax, numpy as np
     from jaxneedle import api, sharding
-    from jaxneedle.simulator import simulate
+    from jaxneedle.simulator import Faults, simulate
 
     assert len(jax.devices()) == 4, jax.devices()
     seqs = [
@@ -59,6 +59,29 @@ _SCRIPT = textwrap.dedent(
             "finite": all(bool(np.all(np.isfinite(x))) for x in a),
         }
     out["lengths"] = [int(r.pose.shape[0]) for r in multi]
+
+    # Re-initialisation on its device only: sequence 0 is regrasped (a 4 mm, 0.5 rad
+    # jump) and loses its track; 5 sequences on 4 devices (padded to 8, 2 per device).
+    jump = Faults(jump_frame=12, jump_pose=(4e-3, 0.0, 0.0, 0.0, 0.0, 0.5))
+    seqs = [
+        simulate("paper", motion="moving", num_frames=28, seed=10 + s, include_init_pose=True,
+                 faults=jump if s == 0 else None).sequence
+        for s in range(5)
+    ]
+    ropts = dict(model="2pt+em", num_particles=64, seed=1, chunk_size=14, reinit_after=3)
+    multi = api.track_batch(seqs, **ropts)
+    single = api.track_batch(seqs, devices=jax.devices()[:1], **ropts)
+    out["reinit"] = [np.flatnonzero(r.status & 32).tolist() for r in multi]
+    out["reinit_single"] = [np.flatnonzero(r.status & 32).tolist() for r in single]
+    # Up to and including the first re-seed (later frames of the re-seeded sequence
+    # diverge from its round-off: 64 particles, an ESS of 4 after the jump).
+    t0 = (out["reinit"][0] or [27])[0] + 1
+    out["reinit_pose_max_abs"] = max(
+        float(np.max(np.abs(a.pose[:t0] - b.pose[:t0]))) for a, b in zip(multi, single)
+    )
+    out["others_pose_max_abs"] = max(
+        float(np.max(np.abs(a.pose - b.pose))) for a, b in zip(multi[1:], single[1:])
+    )
     print("RESULT " + json.dumps(out))
     """
 )
@@ -110,6 +133,19 @@ def test_sharded_results_equal_the_single_device_run(four_devices):
         assert stats["finite"], name
         assert stats["max_abs"] <= atol, (name, stats)
     assert four_devices["status"]["bitwise"]
+
+
+def test_sharded_reinitialisation_is_per_device(four_devices):
+    # Each device decides on its own slice whether to re-seed (no all-reduce): the
+    # regrasped sequence is re-seeded on the same frame as on one device, the others
+    # never.  The re-seed's batched LAPACK solves round differently in a slice of 2
+    # than in a batch of 5 (a few 1e-5), which a 64-particle cloud then amplifies, so
+    # poses are compared up to that frame and for the sequences not re-seeded.
+    reinit = four_devices["reinit"]
+    assert reinit[0] and reinit[1:] == [[], [], [], []], reinit
+    assert reinit[0][0] == four_devices["reinit_single"][0][0]
+    assert four_devices["reinit_pose_max_abs"] <= 1e-4
+    assert four_devices["others_pose_max_abs"] <= 1e-5
 
 
 def test_shard_batch_is_a_no_op_on_one_device():

@@ -151,6 +151,56 @@ def test_log_round_trip_and_matches_opencv(x64):
     np.testing.assert_allclose(got[~reliable], want[~reliable], atol=1e-5)
 
 
+log_relative_batch = jax.jit(jax.vmap(so3.log_relative))
+log_of_product_batch = jax.jit(jax.vmap(lambda r, f: so3.log(r @ f.T)))
+
+
+def _relative_cases(rng):
+    """(R, F, rotvec of R F^T): random references times random and singular relatives."""
+    rel = np.concatenate(
+        [random_axes(rng, 300) * rng.uniform(0.0, PI - 1e-6, size=(300, 1)),
+         singular_rotvecs(rng)]
+    )  # fmt: skip
+    refs = random_axes(rng, rel.shape[0]) * rng.uniform(0.0, PI, size=(rel.shape[0], 1))
+    F = np.stack([cv_exp(w) for w in refs])
+    R = np.stack([cv_exp(w) @ f for w, f in zip(rel, F, strict=True)])
+    return R, F, rel
+
+
+def test_log_relative_equals_log_of_the_product_and_opencv(x64):
+    R, F, rel = _relative_cases(np.random.default_rng(31))
+    got = np.asarray(log_relative_batch(jnp.asarray(R), jnp.asarray(F)))
+    np.testing.assert_allclose(
+        got, np.asarray(log_of_product_batch(jnp.asarray(R), jnp.asarray(F))), atol=1e-14
+    )
+    # OpenCV on the product, where its inverse Rodrigues is reliable (see above); at pi
+    # either sign is the rotation.
+    angle = np.linalg.norm(rel, axis=1)
+    want = np.stack([cv_log(r @ f.T) for r, f in zip(R, F, strict=True)])
+    reliable = (angle > 1e-5) & (angle < PI - 1e-6)
+    np.testing.assert_allclose(got[reliable], want[reliable], atol=1e-11)
+    below_pi = angle < PI - 1e-6
+    np.testing.assert_allclose(got[below_pi], rel[below_pi], atol=1e-11)
+    np.testing.assert_allclose(np.linalg.norm(got[~below_pi], axis=1), angle[~below_pi], atol=1e-6)
+
+
+def test_log_relative_float32_is_within_round_off_of_float64():
+    R, F, rel = _relative_cases(np.random.default_rng(32))
+    got = np.asarray(log_relative_batch(jnp.asarray(R, jnp.float32), jnp.asarray(F, jnp.float32)))
+    assert got.dtype == np.float32
+    below_pi = np.linalg.norm(rel, axis=1) < PI - 1e-3  # the sign at pi is round-off's
+    np.testing.assert_allclose(got[below_pi], rel[below_pi], atol=2e-6)
+
+
+def test_log_relative_jacobian_equals_that_of_log_of_the_product(x64):
+    R, F, _ = _relative_cases(np.random.default_rng(33))
+    R, F = jnp.asarray(R), jnp.asarray(F)
+    got = jax.jit(jax.vmap(jax.jacrev(so3.log_relative)))(R, F)
+    want = jax.jit(jax.vmap(jax.jacrev(lambda r, f: so3.log(r @ f.T))))(R, F)
+    assert np.all(np.isfinite(np.asarray(got)))
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-9, rtol=1e-9)
+
+
 def test_log_at_pi_returns_a_valid_angle_pi_vector(x64):
     """At exactly pi, log may return w or -w; both must reproduce the rotation."""
     rng = np.random.default_rng(4)

@@ -126,6 +126,53 @@ def log(rotation: Array) -> Array:
     return axis_angle_from_quat(quat_from_matrix(rotation))
 
 
+def log_relative(rotation: Array, reference: Array) -> Array:
+    """``log(rotation @ reference.T)``, written entry by entry: the per-particle form.
+
+    The same steps as ``log`` of the product (Shepperd's quaternion from its largest
+    candidate, first on ties as ``argmax``; then ``axis_angle_from_quat``), but on
+    scalars: the branch is a chain of selects, not an ``argmax`` and a gather, and the
+    angle is ``fastmath.arctan2`` (the float32 polynomial; ``jnp.arctan2`` for other
+    dtypes).  Under ``vmap`` over particles those small axes and the library call made
+    the ``pose`` likelihood the slowest point term.  Equal to ``log`` to round-off.
+    """
+    r, f = rotation, reference
+    m = [[r[i, 0] * f[j, 0] + r[i, 1] * f[j, 1] + r[i, 2] * f[j, 2] for j in range(3)]
+         for i in range(3)]  # fmt: skip
+    t = m[0][0] + m[1][1] + m[2][2]
+    c0, c1, c2, c3 = 1.0 + t, 1.0 + 2 * m[0][0] - t, 1.0 + 2 * m[1][1] - t, 1.0 + 2 * m[2][2] - t
+    k0 = (c0 >= c1) & (c0 >= c2) & (c0 >= c3)
+    k1 = ~k0 & (c1 >= c2) & (c1 >= c3)
+    k2 = ~k0 & ~k1 & (c2 >= c3)
+    c_max = jnp.maximum(jnp.maximum(c0, c1), jnp.maximum(c2, c3))
+    s = 2.0 * jnp.sqrt(jnp.maximum(c_max, _eps(t)))
+    d21, d02, d10 = m[2][1] - m[1][2], m[0][2] - m[2][0], m[1][0] - m[0][1]
+    s01, s02, s12 = m[0][1] + m[1][0], m[0][2] + m[2][0], m[1][2] + m[2][1]
+
+    def pick(a0, a1, a2, a3):
+        return jnp.where(k0, a0, jnp.where(k1, a1, jnp.where(k2, a2, a3)))
+
+    quarter = 0.25 * s * s  # the branch's own component, times s
+    q = [pick(quarter, d21, d02, d10), pick(d21, quarter, s01, s02),
+         pick(d02, s01, quarter, s12), pick(d10, s02, s12, quarter)]  # fmt: skip
+    # (the components times s; w >= 0, then unit length, as quat_from_matrix)
+    sign = jnp.where(q[0] < 0.0, -1.0, 1.0)
+    norm = jnp.sqrt(jnp.maximum(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3],
+                                _eps(t) * s * s))  # fmt: skip
+    w, x, y, z = (sign * qk / norm for qk in q)
+    # axis_angle_from_quat, w >= 0 already
+    sq = x * x + y * y + z * z
+    small = sq < 16.0 * _eps(t)
+    n = jnp.sqrt(jnp.where(small, 1.0, sq))
+    w_safe = jnp.where(small, jnp.where(jnp.abs(w) > 0.5, w, 1.0), 1.0)
+    factor = jnp.where(
+        small,
+        2.0 / w_safe * (1.0 - sq / (3.0 * w_safe * w_safe)),
+        2.0 * fastmath.arctan2(n, w) / n,
+    )
+    return jnp.stack([factor * x, factor * y, factor * z])
+
+
 def compose(omega_a: Array, omega_b: Array) -> Array:
     """Axis-angle of ``exp(omega_a) exp(omega_b)`` (the paper's ``a o b``)."""
     return axis_angle_from_quat(

@@ -45,7 +45,7 @@ def prepare_pose(frame: Frame, scene: Scene) -> PoseFeatures:
 def pose_log_likelihood(
     position: Array, rotation: Array, feats: PoseFeatures, params: ObsParams
 ) -> Array:
-    res = jnp.concatenate([position - feats.position, so3.log(rotation @ feats.rotation.T)])
+    res = jnp.concatenate([position - feats.position, so3.log_relative(rotation, feats.rotation)])
     ll = -0.5 * jnp.sum((res / params.pose_std) ** 2) - jnp.sum(
         jnp.log(params.pose_std) + 0.5 * LOG_2PI
     )
