@@ -8,7 +8,8 @@ one runs its own scan and takes its own decisions (skip an all-padding frame,
 re-initialise a lost track) on its own slice.  Under a plain ``jit`` of the whole
 batch those decisions are ``jnp.any`` over the global batch, an all-reduce on every
 frame (on 2 simulated CPU devices that made ``track_batch`` 0.7x as fast as on one).
-With one device both are no-ops.
+With one device ``shard_batch`` is a no-op and ``track_batch`` calls the filter
+directly.
 
 A batch whose size B is not a multiple of the device count D is padded to the next
 multiple with copies of its last element, so every device gets the same share; the
