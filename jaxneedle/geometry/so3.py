@@ -41,17 +41,21 @@ def axis_angle_from_quat(quat: Array) -> Array:
     quat = jnp.asarray(quat)
     quat = jnp.where(quat[0] < 0.0, -quat, quat)
     w, xyz = quat[0], quat[1:]
-    sq = jnp.sum(xyz * xyz)
-    small = sq < 16.0 * _eps(quat)
-    sq_safe = jnp.where(small, 1.0, sq)
-    n = jnp.sqrt(sq_safe)
+    return _axis_angle_factor(w, jnp.sum(xyz * xyz), _eps(quat), jnp.arctan2) * xyz
+
+
+def _axis_angle_factor(w: Array, sq: Array, eps: float, arctan2) -> Array:
+    """``angle / |v|`` of a unit quaternion (w >= 0, v) from w and ``sq = |v|^2``: the
+    series ``2 / w (1 - sq / 3 w^2)`` near the identity, else ``2 arctan2(|v|, w) /
+    |v|`` (``arctan2``: ``jnp.arctan2`` or ``fastmath.arctan2``)."""
+    small = sq < 16.0 * eps
+    n = jnp.sqrt(jnp.where(small, 1.0, sq))
     w_safe = jnp.where(small, jnp.where(jnp.abs(w) > 0.5, w, 1.0), 1.0)
-    factor = jnp.where(
+    return jnp.where(
         small,
         2.0 / w_safe * (1.0 - sq / (3.0 * w_safe * w_safe)),
-        2.0 * jnp.arctan2(n, w) / n,
+        2.0 * arctan2(n, w) / n,
     )
-    return factor * xyz
 
 
 def quat_multiply(p: Array, q: Array) -> Array:
@@ -161,15 +165,7 @@ def log_relative(rotation: Array, reference: Array) -> Array:
                                 _eps(t) * s * s))  # fmt: skip
     w, x, y, z = (sign * qk / norm for qk in q)
     # axis_angle_from_quat, w >= 0 already
-    sq = x * x + y * y + z * z
-    small = sq < 16.0 * _eps(t)
-    n = jnp.sqrt(jnp.where(small, 1.0, sq))
-    w_safe = jnp.where(small, jnp.where(jnp.abs(w) > 0.5, w, 1.0), 1.0)
-    factor = jnp.where(
-        small,
-        2.0 / w_safe * (1.0 - sq / (3.0 * w_safe * w_safe)),
-        2.0 * fastmath.arctan2(n, w) / n,
-    )
+    factor = _axis_angle_factor(w, x * x + y * y + z * z, _eps(t), fastmath.arctan2)
     return jnp.stack([factor * x, factor * y, factor * z])
 
 
