@@ -19,7 +19,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxneedle import sharding
+from jaxneedle import api, sharding
+from jaxneedle.simulator import simulate
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -178,3 +179,11 @@ def test_mesh_axis_name():
     assert mesh.axis_names == ("batch",)
     assert mesh.devices.size == len(jax.devices())
     np.testing.assert_array_equal(mesh.devices.ravel(), np.array(jax.devices()))
+
+
+def test_track_batch_rejects_an_empty_device_list():
+    seq = simulate("paper", num_frames=3, seed=0, include_init_pose=True).sequence
+    compiled_before = api.compile_count()
+    with pytest.raises(ValueError, match="^devices: expected at least one device, got none$"):
+        api.track_batch([seq], num_particles=8, devices=[])
+    assert api.compile_count() == compiled_before
