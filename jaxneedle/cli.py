@@ -125,8 +125,36 @@ def _cmd_track(args: argparse.Namespace) -> int:
         payload["rotation_error_deg"] = rot_deg
         line += f", mean error {pos_mm:.3f} mm / {rot_deg:.3f} deg"
     line += f" -> {out}"
+    counts = _import("jaxneedle.filter", "status_counts", "track")(result.status)
+    payload["status_counts"] = counts
     _emit(args, line, payload)
+    for warning in _track_warnings(counts, frames, result.model):
+        print(f"{PROG}: warning: {warning}", file=sys.stderr)
     return EXIT_OK
+
+
+#: Share of a run's frames flagged inconsistent, or with collapsed weights, from which
+#: ``jaxneedle track`` warns that the track may be lost.
+LOST_TRACK_SHARE = 0.2
+
+
+def _track_warnings(counts: dict[str, int], frames: int, model: str) -> list[str]:
+    """Warnings for a run whose status flags say the track may be lost (stderr, also
+    under ``--quiet``; the counts are in the ``--json`` summary as ``status_counts``)."""
+    out = []
+    for key, what in (
+        ("inconsistent", "inconsistent (the detections disagree with the tracked needle)"),
+        ("weight_collapse", "with collapsed weights (no particle explains the detections)"),
+    ):
+        n = counts.get(key, 0)
+        if n > LOST_TRACK_SHARE * frames:
+            out.append(f"{n} of {frames} frames are flagged {what}: the track may be lost")
+    if out and model != "robust":
+        out.append(
+            "the 'robust' model (--model robust) tolerates wrong detections and re-seeds a "
+            "lost track"
+        )
+    return out
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:

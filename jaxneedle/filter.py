@@ -16,6 +16,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import Array, lax
 from jax.scipy.special import logsumexp
 
@@ -37,6 +38,24 @@ STATUS_REINITIALISED = 32  #: the cloud was re-seeded from the detections
 #: The frame's log-evidence is far below what the noise model predicts (see
 #: ``evidence_deficit``): the detections disagree with the predicted needle.
 STATUS_INCONSISTENT = 64
+
+#: Each status bit's name in reports (``status_counts``, the CLI's ``track`` summary).
+STATUS_NAMES: dict[int, str] = {
+    STATUS_NO_DETECTIONS: "no_detections",
+    STATUS_WEIGHT_COLLAPSE: "weight_collapse",
+    STATUS_RESAMPLED: "resampled",
+    STATUS_BIMODAL: "bimodal",
+    STATUS_LOW_ESS: "low_ess",
+    STATUS_REINITIALISED: "reinitialised",
+    STATUS_INCONSISTENT: "inconsistent",
+}
+
+
+def status_counts(status) -> dict[str, int]:
+    """Host side: the number of frames that carry each status bit, by ``STATUS_NAMES``,
+    from a (T,) status array (``StepInfo.status``, ``TrackResult.status``)."""
+    bits = np.asarray(status).astype(np.int64)
+    return {name: int(np.count_nonzero(bits & bit)) for bit, name in STATUS_NAMES.items()}
 
 
 @dataclasses.dataclass(frozen=True)

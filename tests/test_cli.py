@@ -491,3 +491,47 @@ def test_reproduce_size_options_reach_the_configuration(tmp_path, capsys, monkey
     with pytest.raises(SystemExit) as info:  # a usage error, as argparse reports them
         cli.main(["reproduce", "--out", str(tmp_path / "o"), "--particles", "0"])
     assert info.value.code == 2 and "--particles" in capsys.readouterr().err
+
+
+def test_track_warns_when_the_flags_say_the_track_is_lost(files, capsys, monkeypatch):
+    """A run whose frames are mostly flagged inconsistent or collapsed ends with warnings
+    on stderr (also under --quiet); the counts are in the JSON summary."""
+    from jaxneedle import filter as pf
+
+    est = perturbed_pose(files.sequence.gt_pose, [2.0] * 4, [3.0] * 4, seed=5)
+    status = np.zeros(4, np.int32)
+
+    def fake_track(seq, **kwargs):
+        return result_for(est)._replace(status=status.copy(), model=kwargs["model"])
+
+    monkeypatch.setitem(sys.modules, "jaxneedle.api", types.SimpleNamespace(track=fake_track))
+    out_path = files.dir / "tracked.npz"
+    argv = ["--quiet", "track", files.seq, "-o", out_path]
+    code, _, err = run(argv, capsys)
+    assert code == 0 and err == ""  # clean flags: no warning
+
+    status[:] = [pf.STATUS_RESAMPLED, pf.STATUS_INCONSISTENT | pf.STATUS_LOW_ESS] * 2
+    status[3] |= pf.STATUS_WEIGHT_COLLAPSE
+    code, out, err = run(argv + ["--json"], capsys)
+    assert code == 0
+    assert json.loads(out)["status_counts"] == {
+        "no_detections": 0,
+        "weight_collapse": 1,
+        "resampled": 2,
+        "bimodal": 0,
+        "low_ess": 2,
+        "reinitialised": 0,
+        "inconsistent": 2,
+    }
+    lines = err.splitlines()
+    assert len(lines) == 3, err
+    assert lines[0].startswith("jaxneedle: warning: 2 of 4 frames are flagged inconsistent")
+    assert "track may be lost" in lines[0]
+    assert lines[1].startswith("jaxneedle: warning: 1 of 4 frames are flagged with collapsed")
+    assert "--model robust" in lines[2]
+    code, _, err = run(argv + ["--model", "robust"], capsys)
+    assert code == 0 and len(err.splitlines()) == 2 and "--model robust" not in err
+
+    status[:] = [pf.STATUS_INCONSISTENT, 0, 0, 0]  # one frame in four: below the share
+    code, _, err = run(argv, capsys)
+    assert code == 0 and err == ""

@@ -1,0 +1,134 @@
+"""The automatic start (``jaxneedle.initialise``): its robust window refinement and its
+choice among the first frames' candidates, against wrong detections."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxneedle as jn
+from jaxneedle import api, initialise, metrics
+from jaxneedle.simulator import simulate
+
+
+def test_cauchy_factor_gives_the_cauchy_loss(x64):
+    """factor(s)^2 s = c^2 log(1 + s / c^2) (float64 NumPy), across the series switch;
+    the derivative matches central differences and is finite at 0."""
+    c = initialise.ROBUST_SCALE
+    s = np.concatenate([[0.0], np.logspace(-9, 20, 300), c**2 * np.array([0.99e-4, 1.01e-4])])
+    f = np.asarray(initialise.cauchy_factor(jnp.asarray(s), c))
+    np.testing.assert_allclose(f**2 * s, c**2 * np.log1p(s / c**2), rtol=1e-12, atol=1e-300)
+    assert f[0] == 1.0
+    grad = jax.vmap(jax.grad(lambda v: initialise.cauchy_factor(v, c)))
+    for point in (0.0, 1e-6, c**2 * 1e-4, 1.0, 30.0, 1e6):
+        h = max(1e-7, 1e-6 * point)
+        lo = max(point - h, 0.0)
+        fd = (
+            float(initialise.cauchy_factor(jnp.asarray(point + h), c))
+            - float(initialise.cauchy_factor(jnp.asarray(lo), c))
+        ) / (point + h - lo)
+        g = float(grad(jnp.asarray([point]))[0])
+        assert np.isfinite(g)
+        assert g == pytest.approx(fd, rel=1e-4, abs=1e-9), point
+    # float32 stays finite for the largest pixels a detector could write
+    f32 = initialise.cauchy_factor(jnp.asarray([0.0, 1.0, 1e18, 3e38], jnp.float32), c)
+    assert np.all(np.isfinite(np.asarray(f32)))
+
+
+def test_back_to_first_frame_undoes_the_actions(x64):
+    """A pose at window frame j, moved back by actions 1..j, is frame 0's pose: float64
+    NumPy composition of the action chain (Rodrigues via metrics)."""
+    rng = np.random.default_rng(3)
+    actions = np.concatenate([rng.normal(0, 0.01, (4, 3)), rng.normal(0, 0.3, (4, 3))], 1)
+    pose0 = np.concatenate([rng.normal(0, 0.05, 3), rng.normal(0, 1.0, 3)])
+    poses = [pose0]
+    for i in range(1, 4):  # pose_i = E_i pose_{i-1}
+        b = poses[-1][:3] + actions[i, :3]
+        r = metrics.axis_angle_to_matrix(actions[i, 3:]) @ metrics.axis_angle_to_matrix(
+            poses[-1][3:]
+        )
+        poses.append(np.concatenate([b, _rotvec(r)]))
+    for j in range(4):
+        back = initialise._back_to_first_frame(
+            jnp.asarray(poses[j][None]), jnp.asarray(actions), jnp.asarray(j)
+        )
+        back = np.asarray(back)[0]
+        np.testing.assert_allclose(back[:3], pose0[:3], atol=1e-12)
+        err = metrics.rotation_error_rad(back[None], pose0[None])[0]
+        assert err < 1e-10, (j, err)
+
+
+def _rotvec(r: np.ndarray) -> np.ndarray:
+    import cv2
+
+    return cv2.Rodrigues(r)[0].reshape(3)
+
+
+# Wrong detections in the automatic start's window: (frame, what).
+_FAULTS = {
+    "body at 1e9 px, frame 5": lambda s: s.body.__setitem__((5, 0, 0), 1e9),
+    "body outside the image, frame 5": lambda s: s.body.__setitem__((5, 0, 0), (5e3, 5e3)),
+    "tail 100 px off, frame 5": lambda s: s.tail.__setitem__((5, 1), s.tail[5, 1] + 100.0),
+    "body 100 px off, frame 0": lambda s: s.body.__setitem__((0, 0, 0), s.body[0, 0, 0] + 100),
+    "tail 100 px off, frame 0": lambda s: s.tail.__setitem__((0, 0), s.tail[0, 0] + 100.0),
+}
+
+
+@pytest.fixture(scope="module")
+def window():
+    sim = simulate(scene="paper", motion="moving", num_frames=10, sigma_px=1.0, seed=11)
+    return sim.sequence
+
+
+def _faulty(seq, fault):
+    seq = seq._replace(body=seq.body.copy(), tail=seq.tail.copy())
+    _FAULTS[fault](seq)
+    return seq
+
+
+def _heaviest_error(seq, **kwargs):
+    """(mm, deg) of the prior's heaviest component from the frame-0 ground truth."""
+    scene, frames = api.scene_from_sequence(seq), api.frames_from_sequence(seq)
+    sigma = jnp.ones((seq.num_cameras,), jnp.float32)
+    prior, ok = _prior_jit(frames, scene, sigma, **kwargs)
+    assert bool(ok)
+    best = np.asarray(prior.means)[int(np.argmax(np.asarray(prior.weights)))]
+    e = metrics.pose_errors(best[None].astype(np.float64), seq.gt_pose[:1])
+    return float(e["position_mm"][0]), float(e["rotation_deg"][0])
+
+
+_prior_jit = jax.jit(initialise.prior_from_frames, static_argnames=("robust_scale", "start_frames"))
+
+
+@pytest.mark.parametrize("fault", list(_FAULTS))
+def test_one_wrong_detection_does_not_move_the_start(window, fault):
+    """One wrong detection anywhere in the 10-frame window (first frame included) leaves
+    the heaviest prior component where it is on clean detections (within 0.15 mm and
+    0.5 deg; measured: at most 0.05 mm and 0.07 deg); the plain least-squares start from the first
+    frame alone is dragged away by it (by > 1 mm or > 5 deg; measured: 1.9 mm and more,
+    11 deg and more), so the case is a real test."""
+    clean_mm, clean_deg = _heaviest_error(window)
+    assert clean_mm < 1.0 and clean_deg < 3.0
+    seq = _faulty(window, fault)
+    mm, deg = _heaviest_error(seq)
+    assert abs(mm - clean_mm) < 0.15 and abs(deg - clean_deg) < 0.5, (fault, mm, deg)
+    old_mm, old_deg = _heaviest_error(seq, robust_scale=None, start_frames=1)
+    assert old_mm > clean_mm + 1.0 or old_deg > clean_deg + 5.0, (fault, old_mm, old_deg)
+
+
+def test_track_survives_a_wrong_detection_in_the_start_window():
+    """End to end (regression): one body point at 1e9 px in frame 5 used to drag the
+    automatic start, and every frame after it, hundreds of kilometres away.  Now the
+    error after the window is that of a clean run (0.65 mm there, 1.04 mm here with 300
+    particles; the bound leaves room for the small cloud's spread)."""
+    sim = simulate(scene="paper", motion="moving", num_frames=30, sigma_px=1.0, seed=4)
+    seq = sim.sequence
+    body = seq.body.copy()
+    body[5, 0, 0] = 1e9
+    r = jn.track(seq._replace(body=body), model="2pt+em", num_particles=300)
+    assert np.all(np.isfinite(r.pose)) and np.all(np.isfinite(r.pose_cov))
+    e = metrics.pose_errors(r.pose, seq.gt_pose)
+    assert np.mean(e["position_mm"][10:]) < 2.0, e["position_mm"]
+    assert np.mean(e["rotation_deg"][10:]) < 10.0, e["rotation_deg"]
