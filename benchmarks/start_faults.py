@@ -9,7 +9,9 @@ wrong detection in the automatic start's 10-frame window: a body point at 1e9 px
   first ``initialise.START_FRAMES`` frames) and as it was before (least squares,
   candidates from the first frame alone; ``robust_scale=None, start_frames=1``);
 - the track (built the new way): mean position error over frames 10-39 for
-  ``2pt+em`` and ``robust``, and how many seeds keep it under 1 mm.
+  ``2pt+em`` and ``robust``, how many seeds keep it under 1 mm, and the share of those
+  frames flagged ``STATUS_INCONSISTENT`` (the lowest over seeds: a lost track with few
+  flags is a silent one).
 
 Usage: ``python benchmarks/start_faults.py [--seeds 8] [--particles 500] [--out FILE]``
 """
@@ -29,6 +31,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 from jaxneedle import api, contract, initialise  # noqa: E402
+from jaxneedle import filter as pf  # noqa: E402
 from jaxneedle.metrics import pose_errors  # noqa: E402
 from jaxneedle.simulator import simulate  # noqa: E402
 
@@ -96,6 +99,8 @@ def main(argv=None) -> int:
                 e = pose_errors(r.pose, seq.gt_pose)
                 row[f"{model}_mm"] = float(np.mean(e["position_mm"][SKIP:]))
                 row[f"{model}_deg"] = float(np.mean(e["rotation_deg"][SKIP:]))
+                flagged = (np.asarray(r.status)[SKIP:] & pf.STATUS_INCONSISTENT) != 0
+                row[f"{model}_flagged"] = float(np.mean(flagged))
             rows.append(row)
     print(
         f"one wrong detection in the start window; paper scene, moving, sigma 1 px, "
@@ -103,7 +108,9 @@ def main(argv=None) -> int:
     )
     print(
         "| fault | start now (mm / deg) | start before (mm / deg) | "
-        + " | ".join(f"{m}: frames {SKIP}+ error mm (seeds < 1 mm)" for m in MODELS)
+        + " | ".join(
+            f"{m}: frames {SKIP}+ error mm (seeds < 1 mm; least share flagged)" for m in MODELS
+        )
         + " |"
     )
     print("|---|---|---|" + "---|" * len(MODELS))
@@ -121,8 +128,10 @@ def main(argv=None) -> int:
         summary[fault] = {k: med(k) for k in sel[0] if k not in ("seed", "fault")}
         for m in MODELS:
             good = sum(r[f"{m}_mm"] < 1.0 for r in sel)
+            least = min(r[f"{m}_flagged"] for r in sel)
             summary[fault][f"{m}_seeds_under_1mm"] = good
-            cells.append(f"{med(f'{m}_mm'):.3g} ({good}/{len(sel)})")
+            summary[fault][f"{m}_least_flagged"] = least
+            cells.append(f"{med(f'{m}_mm'):.3g} ({good}/{len(sel)}; {least:.0%})")
         print(f"| {fault} | " + " | ".join(cells) + " |")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -35,6 +35,18 @@ DEFAULT_CHUNK = 64
 #: for those models and 0 (off) for the others, where outliers alone make frames
 #: inconsistent and a re-initialisation can replace a good cloud by a pose fitted to them.
 DEFAULT_REINIT_AFTER = 3
+#: Track-loss threshold (``FilterConfig.inconsistency_nats``, nats per observation below
+#: the zero-residual reference) of the models whose point and body terms are all
+#: Gaussian (``2pt+em``, ``1pt+em``, ``2pt+em-arc``, ``fps``).  Under their noise model a
+#: frame's deficit is half a chi-square per observation (about 0.7 on average, at most
+#: 2.2 in 3700 clean frames of the paper scene at sigma 0.5-1.5 px with the right
+#: ``pixel_sigma``), so 3 is a false alarm in about 1e-7 of the frames of a stereo pair
+#: (14 residual coordinates over 10 observations) and 1e-4 of one camera's.  A track lost to
+#: a pose that explains the detections almost as well sits at 3-26; the outlier-robust
+#: models keep ``FilterConfig``'s 8, whose outlier terms cost about 9 nats each.  With a
+#: ``pixel_sigma`` half the real noise about a third of clean frames are flagged: the
+#: detections disagree with the noise model.
+GAUSSIAN_INCONSISTENCY_NATS = 3.0
 DTYPE = jnp.float32
 
 
@@ -201,12 +213,14 @@ def make_options(
     if reinit_after is None:
         reinit_after = DEFAULT_REINIT_AFTER if model.robust else 0
     reinit_after = _check_int("reinit_after", reinit_after, 0)
+    nats = pf.FilterConfig.inconsistency_nats if model.robust else GAUSSIAN_INCONSISTENCY_NATS
     config = pf.FilterConfig(
         model=model,
         num_particles=num_particles,
         resampling=resampling,
         ess_threshold=float(ess_threshold),
         reinit_after=reinit_after,
+        inconsistency_nats=nats,
     )
     pos, rot = _pair("motion_std", motion_std, DEFAULT_MOTION_STD)
     sigma = _check_sigma(pixel_sigma, num_cameras)

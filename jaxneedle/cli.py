@@ -143,7 +143,11 @@ def _track_warnings(counts: dict[str, int], frames: int, model: str) -> list[str
     under ``--quiet``; the counts are in the ``--json`` summary as ``status_counts``)."""
     out = []
     for key, what in (
-        ("inconsistent", "inconsistent (the detections disagree with the tracked needle)"),
+        (
+            "inconsistent",
+            "inconsistent (the detections disagree with the tracked needle, or are noisier "
+            "than --pixel-sigma says)",
+        ),
         ("weight_collapse", "with collapsed weights (no particle explains the detections)"),
     ):
         n = counts.get(key, 0)

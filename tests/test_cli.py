@@ -532,6 +532,15 @@ def test_track_warns_when_the_flags_say_the_track_is_lost(files, capsys, monkeyp
     code, _, err = run(argv + ["--model", "robust"], capsys)
     assert code == 0 and len(err.splitlines()) == 2 and "--model robust" not in err
 
-    status[:] = [pf.STATUS_INCONSISTENT, 0, 0, 0]  # one frame in four: below the share
+    # The share: warned above a fifth of the frames (2 of 10: no; 3 of 10: yes).
+    seq10 = make_sequence(num_frames=10)
+    seq10_path = contract.save_sequence(files.dir / "seq10.npz", seq10)
+    est = perturbed_pose(seq10.gt_pose, [1.0] * 10, [1.0] * 10)
+    status = np.zeros(10, np.int32)
+    argv = ["--quiet", "track", seq10_path, "-o", out_path]
+    status[:2] = pf.STATUS_INCONSISTENT
     code, _, err = run(argv, capsys)
     assert code == 0 and err == ""
+    status[:3] = pf.STATUS_INCONSISTENT
+    code, _, err = run(argv, capsys)
+    assert code == 0 and err.startswith("jaxneedle: warning: 3 of 10 frames are flagged")

@@ -132,3 +132,33 @@ def test_track_survives_a_wrong_detection_in_the_start_window():
     e = metrics.pose_errors(r.pose, seq.gt_pose)
     assert np.mean(e["position_mm"][10:]) < 2.0, e["position_mm"]
     assert np.mean(e["rotation_deg"][10:]) < 10.0, e["rotation_deg"]
+
+
+def test_gaussian_models_use_the_tighter_track_loss_threshold():
+    for model in ("2pt+em", "1pt+em", "2pt+em-arc", "fps"):
+        cfg = api.make_options(2, model, 16).config
+        assert cfg.inconsistency_nats == api.GAUSSIAN_INCONSISTENCY_NATS == 3.0, model
+    assert api.make_options(2, "robust", 16).config.inconsistency_nats == 8.0
+
+
+@pytest.mark.parametrize("seed", [4, 5])
+def test_a_wrong_first_detection_is_tracked_or_flagged(seed):
+    """The tail 100 px off in the FIRST frame can still mislead the Gaussian 2pt+em (the
+    broad first cloud follows it: README, Reliability), but never silently: either the
+    track stays within 1 mm after the window, or most later frames are flagged
+    inconsistent.  The clean run is never flagged.  (Both seeds end 5-6 mm off, flagged
+    in every frame after the window; with the robust models' 8 nats per observation they
+    were flagged in 10 % and 5 % of them.)"""
+    from jaxneedle import filter as pf
+
+    seq = simulate(scene="paper", motion="moving", num_frames=30, sigma_px=1.0, seed=seed).sequence
+    tail = seq.tail.copy()
+    tail[0, 0] += 100.0
+    for name, s in (("clean", seq), ("fault", seq._replace(tail=tail))):
+        r = jn.track(s, model="2pt+em", num_particles=300)
+        err = float(np.mean(metrics.pose_errors(r.pose, seq.gt_pose)["position_mm"][10:]))
+        flagged = float(np.mean((r.status[10:] & pf.STATUS_INCONSISTENT) != 0))
+        if name == "clean":
+            assert err < 1.0 and flagged == 0.0, (err, flagged)
+        else:
+            assert err < 1.0 or flagged >= 0.5, (err, flagged)
