@@ -56,7 +56,7 @@ def quat_norm_error(state: pf.FilterState) -> float:
 
 def _block_row(mode, start, stop, state, poses, gt, status, seconds) -> dict:
     err = pose_errors(np.asarray(poses, np.float64), gt)
-    status = np.asarray(status)
+    counts = pf.status_counts(status)
     return {
         "mode": mode,
         "frames": [int(start), int(stop)],
@@ -65,8 +65,8 @@ def _block_row(mode, start, stop, state, poses, gt, status, seconds) -> dict:
         "position_error_mm_mean": float(np.mean(err["position_mm"])),
         "position_error_mm_max": float(np.max(err["position_mm"])),
         "rotation_error_deg_mean": float(np.mean(err["rotation_deg"])),
-        "inconsistent_frames": int(np.count_nonzero(status & pf.STATUS_INCONSISTENT)),
-        "reinitialised_frames": int(np.count_nonzero(status & pf.STATUS_REINITIALISED)),
+        "inconsistent_frames": counts["inconsistent"],
+        "reinitialised_frames": counts["reinitialised"],
         "ms_per_frame": 1e3 * seconds / max(stop - start, 1),
         "rss_mib": rss_mib(),
     }

@@ -250,18 +250,14 @@ def _first_initialisable_frame(seq: Sequence) -> int:
 
 
 def _transport_back(prior: pf.Prior, actions: np.ndarray, upto: int) -> pf.Prior:
-    """Move a prior from frame ``upto`` to before frame 0 by undoing actions[0..upto]."""
-    from jaxneedle.geometry import so3
-
-    db = jnp.asarray(actions[: upto + 1, :3].sum(axis=0), prior.means.dtype)
-    rot_back = jnp.eye(3, dtype=prior.means.dtype)
-    for t in range(upto + 1):  # R_upto = E_upto ... E_0 R_prior  =>  R_prior = E_0^T ... R_upto
-        rot_back = rot_back @ so3.exp(jnp.asarray(actions[t, 3:], prior.means.dtype)).T
-
-    def move(m):
-        return jnp.concatenate([m[:3] - db, so3.log(rot_back @ so3.exp(m[3:]))])
-
-    return prior._replace(means=jax.vmap(move)(prior.means))
+    """Move a prior from frame ``upto`` to before frame 0 by undoing actions[0..upto]
+    (``initialise.back_to_first_frame`` with "before frame 0" as its frame 0)."""
+    dtype = prior.means.dtype
+    rows = np.concatenate([np.zeros((1, 6)), np.asarray(actions[: upto + 1])])
+    means = initialise.back_to_first_frame(
+        prior.means, jnp.asarray(rows, dtype), jnp.asarray(upto + 1)
+    )
+    return prior._replace(means=means)
 
 
 _prior_from_frames_jit = jax.jit(initialise.prior_from_frames)

@@ -229,7 +229,7 @@ def _online_latency(model: str, num_particles: int, num_frames: int) -> dict:
         else:
             latencies.append(elapsed)
     p50 = float(np.percentile(latencies, 50))
-    statuses = np.asarray(statuses)
+    counts = pf.status_counts(statuses)
     errors = metrics.pose_errors(np.stack(poses), seq.gt_pose)
     return {
         "online_first_update_s": first,
@@ -239,9 +239,9 @@ def _online_latency(model: str, num_particles: int, num_frames: int) -> dict:
         "online_updates": len(latencies),
         "online_median_error_mm": float(np.median(errors["position_mm"])),
         "online_median_error_deg": float(np.median(errors["rotation_deg"])),
-        "online_resampled_frames": int(np.sum((statuses & pf.STATUS_RESAMPLED) != 0)),
-        "online_inconsistent_frames": int(np.sum((statuses & pf.STATUS_INCONSISTENT) != 0)),
-        "online_reinitialised_frames": int(np.sum((statuses & pf.STATUS_REINITIALISED) != 0)),
+        "online_resampled_frames": counts["resampled"],
+        "online_inconsistent_frames": counts["inconsistent"],
+        "online_reinitialised_frames": counts["reinitialised"],
     }
 
 

@@ -46,9 +46,10 @@ ROBUST_SCALE = 5.0
 START_FRAMES = 3
 
 
-def _back_to_first_frame(poses: Array, actions: Array, j: Array) -> Array:
-    """(n, 6) poses of window frame ``j`` moved back to frame 0 by undoing the actions of
-    frames ``1..j`` (``actions``: the window's first rows, (J, 6))."""
+def back_to_first_frame(poses: Array, actions: Array, j: Array) -> Array:
+    """(n, 6) poses at frame ``j`` moved back to frame 0 by undoing the actions of frames
+    ``1..j`` (``actions``: (J, 6) rows of frames 0..J-1, row 0 unused; ``j`` < J may be
+    traced)."""
     rot_back = jnp.eye(3, dtype=poses.dtype)
     db = jnp.zeros(3, poses.dtype)
     for i in range(1, actions.shape[0]):
@@ -262,7 +263,7 @@ def prior_from_frames(
             fit="fitzgibbon",
         )
     )(starts)  # (J, 2C, 6), (J, 2C)
-    poses = jax.vmap(_back_to_first_frame, in_axes=(0, None, 0))(
+    poses = jax.vmap(back_to_first_frame, in_axes=(0, None, 0))(
         poses, frames.action[:num_starts], jnp.arange(num_starts)
     )
     j, n_cand = ok.shape

@@ -51,7 +51,7 @@ def test_back_to_first_frame_undoes_the_actions(x64):
         )
         poses.append(np.concatenate([b, _rotvec(r)]))
     for j in range(4):
-        back = initialise._back_to_first_frame(
+        back = initialise.back_to_first_frame(
             jnp.asarray(poses[j][None]), jnp.asarray(actions), jnp.asarray(j)
         )
         back = np.asarray(back)[0]
