@@ -785,6 +785,10 @@ def _fsync_directory(directory: Path) -> None:
         os.close(dir_fd)
 
 
+_ZIP_MAGICS = (b"PK\x03\x04", b"PK\x05\x06")  # a zip's first local header; an empty zip
+_NPY_MAGIC = b"\x93NUMPY"
+
+
 def _read_npz(path: str | os.PathLike[str], keys: tuple[str, ...]) -> dict[str, np.ndarray]:
     """Reads the members named in ``keys`` from an ``.npz`` file, without pickle.
 
@@ -795,6 +799,18 @@ def _read_npz(path: str | os.PathLike[str], keys: tuple[str, ...]) -> dict[str, 
         raise ContractError(f"path: no such file {str(source)!r}")
     if source.is_dir():
         raise ContractError(f"path: {str(source)!r} is a directory, expected an .npz file")
+    try:
+        with source.open("rb") as handle:
+            magic = handle.read(16)
+    except OSError as exc:
+        raise ContractError(f"path: cannot read {str(source)!r}: {exc}") from exc
+    if not magic:
+        raise ContractError(f"path: {str(source)!r} is empty, expected an .npz archive")
+    if not magic.startswith(_ZIP_MAGICS) and not magic.startswith(_NPY_MAGIC):
+        raise ContractError(
+            f"path: {str(source)!r} is not an .npz archive (a zip of .npy arrays); "
+            f"it starts with {magic!r}"
+        )
     try:
         archive = np.load(source, allow_pickle=False)
     except ValueError as exc:

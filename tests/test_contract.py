@@ -456,15 +456,22 @@ def test_missing_file(tmp_path):
 
 
 @pytest.mark.parametrize(
-    "content",
-    [b"", b"this is not an npz file at all", b"PK\x03\x04garbage-zip-header" + bytes(64)],
-    ids=["empty", "text", "bad-zip"],
+    "content, message",
+    [
+        (b"", r"is empty, expected an \.npz archive$"),
+        (b"this is not an npz file at all", r"is not an \.npz archive .*starts with b'this is "),
+        (b"\x80\x04\x95pickle", r"is not an \.npz archive .*starts with b'\\x80"),
+        (b"PK\x03\x04garbage-zip-header" + bytes(64), r"is corrupt \("),
+    ],
+    ids=["empty", "text", "whole-file-pickle", "bad-zip"],
 )
-def test_corrupt_file(tmp_path, content):
+def test_corrupt_file(tmp_path, content, message):
+    """The message says what the file is, not NumPy's advice to unpickle it."""
     path = tmp_path / "bad.npz"
     path.write_bytes(content)
-    with pytest.raises(ContractError, match=r"^path: "):
+    with pytest.raises(ContractError, match=r"^path: '.*bad\.npz' " + message) as info:
         load_sequence(path)
+    assert "allow_pickle" not in str(info.value)
 
 
 def test_truncated_archive(tmp_path):
