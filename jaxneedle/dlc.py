@@ -26,13 +26,14 @@ import json
 import logging
 import math
 import os
+import re
 from collections.abc import Sequence as SequenceABC
 from typing import NamedTuple
 
 import cv2
 import numpy as np
 
-from jaxneedle.contract import Sequence, validate_sequence
+from jaxneedle.contract import ContractError, Sequence, _read_npz, validate_sequence
 
 __all__ = [
     "CameraCalibration",
@@ -114,8 +115,7 @@ def read_dlc(path: str | os.PathLike, *, individual: str | None = None) -> DlcTa
 
 
 def _read_dlc_csv(path: str) -> tuple[list[str], list[tuple[str, ...]], np.ndarray]:
-    with open(path, newline="", encoding="utf-8-sig") as handle:
-        rows = [row for row in csv.reader(handle)]
+    rows = _csv_rows(path, "a DeepLabCut CSV")
     if not rows:
         raise ValueError(f"{path}: empty file, expected a DeepLabCut CSV")
     # Header rows: first cell is the level name, until the "coords" row.
@@ -168,6 +168,15 @@ def _read_dlc_csv(path: str) -> tuple[list[str], list[tuple[str, ...]], np.ndarr
     return level_names, columns, values
 
 
+def _csv_rows(path: str, what: str) -> list[list[str]]:
+    """The rows of a UTF-8 CSV file; a binary or undecodable file names ``path``."""
+    try:
+        with open(path, newline="", encoding="utf-8-sig") as handle:
+            return list(csv.reader(handle))
+    except (UnicodeDecodeError, csv.Error) as err:
+        raise ValueError(f"{path}: expected {what} (UTF-8 text): {err}") from None
+
+
 def _read_dlc_h5(path: str) -> tuple[list[str], list[tuple[str, ...]], np.ndarray]:
     try:
         import pandas as pd
@@ -182,6 +191,10 @@ def _read_dlc_h5(path: str) -> tuple[list[str], list[tuple[str, ...]], np.ndarra
         raise ImportError(f"{path}: {_INSTALL_HINT}") from err
     except KeyError as err:
         raise ValueError(f"{path}: no DeepLabCut table (key 'df_with_missing'): {err}") from None
+    except (OSError, RuntimeError) as err:  # not HDF5, truncated (tables.HDF5ExtError)
+        raise ValueError(
+            f"{path}: cannot read it as HDF5, expected a DeepLabCut .h5 file ({_hdf5_reason(err)})"
+        ) from None
     if not isinstance(frame, pd.DataFrame) or not isinstance(frame.columns, pd.MultiIndex):
         raise ValueError(
             f"{path}: expected a DataFrame with MultiIndex columns (scorer, bodyparts, coords)"
@@ -193,6 +206,14 @@ def _read_dlc_h5(path: str) -> tuple[list[str], list[tuple[str, ...]], np.ndarra
     except (TypeError, ValueError) as err:
         raise ValueError(f"{path}: expected numeric x / y / likelihood values: {err}") from None
     return level_names, columns, values
+
+
+def _hdf5_reason(err: Exception) -> str:
+    """The innermost line of an HDF5 error back trace ("file signature not found")."""
+    lines = [line.strip() for line in str(err).splitlines() if line.strip()]
+    if "End of HDF5 error back trace" in lines[1:]:
+        return lines[lines.index("End of HDF5 error back trace") - 1]
+    return lines[-1] if lines else type(err).__name__
 
 
 def _table_from_columns(
@@ -387,6 +408,23 @@ def load_calibration(
 
 
 def _calibration_opencv(path: str):
+    try:
+        return _read_opencv_storage(path)
+    except (cv2.error, SystemError) as err:  # a parse error (SystemError wraps cv2.error)
+        raise ValueError(
+            f"{path}: not a valid OpenCV YAML/XML calibration ({_cv2_reason(err)})"
+        ) from None
+
+
+def _cv2_reason(err: Exception) -> str:
+    """What an OpenCV parse error says, e.g. "calib.yaml(2): Missing , between the elements"."""
+    cause = err.__cause__ if isinstance(err.__cause__, cv2.error) else err
+    text = " ".join(str(cause).split())
+    match = re.search(r"in function '(.*)'$", text)
+    return match.group(1) if match else text
+
+
+def _read_opencv_storage(path: str):
     fs = cv2.FileStorage(path, cv2.FILE_STORAGE_READ)
     if not fs.isOpened():
         raise ValueError(f"{path}: cv2.FileStorage could not open the file")
@@ -459,7 +497,7 @@ def _calibration_json(path: str):
     try:
         with open(path, encoding="utf-8") as handle:
             data = json.load(handle)
-    except json.JSONDecodeError as err:
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise ValueError(f"{path}: invalid JSON: {err}") from None
     if not isinstance(data, dict) or not isinstance(data.get("cameras"), list):
         raise ValueError(f'{path}: expected {{"cameras": [{{"K": ..., ...}}, ...]}}')
@@ -475,26 +513,47 @@ def _calibration_json(path: str):
     return ks, ts, sizes, dists
 
 
+_NPZ_CALIBRATION_KEYS = ("intrinsics", "extrinsics", "image_size", "distortion")
+
+
 def _calibration_npz(path: str):
-    with np.load(path, allow_pickle=False) as data:
-        missing = [k for k in ("intrinsics", "extrinsics", "image_size") if k not in data]
-        if missing:
-            raise ValueError(f"{path}: missing key(s) {missing}, got {sorted(data.files)}")
-        ks = np.asarray(data["intrinsics"], dtype=np.float64)
-        ts = np.asarray(data["extrinsics"], dtype=np.float64)
-        sizes = np.asarray(data["image_size"])
-        dist = np.asarray(data["distortion"], dtype=np.float64) if "distortion" in data else None
+    try:
+        data = _read_npz(path, _NPZ_CALIBRATION_KEYS)
+    except ContractError as err:  # not an archive, corrupt, or an object (pickled) member
+        key, _, problem = str(err).partition(": ")
+        if key == "path":
+            raise ValueError(f"calibration {problem}") from None  # problem names the file
+        raise ValueError(f"{path}: {key}: expected a numeric array; {problem}") from None
+    missing = [k for k in _NPZ_CALIBRATION_KEYS[:3] if k not in data]
+    if missing:
+        raise ValueError(
+            f"{path}: missing key(s) {missing}, expected intrinsics (C,3,3), extrinsics (C,4,4), "
+            "image_size (C,2) and optionally distortion (C,k)"
+        )
+    ks = _as_float(path, "intrinsics", data["intrinsics"])
+    ts = _as_float(path, "extrinsics", data["extrinsics"])
+    sizes = _as_float(path, "image_size", data["image_size"])
+    dist = _as_float(path, "distortion", data["distortion"]) if "distortion" in data else None
     if ks.ndim != 3 or ts.ndim != 3 or sizes.ndim != 2:
         raise ValueError(
             f"{path}: expected intrinsics (C,3,3), extrinsics (C,4,4), image_size (C,2), got "
             f"{ks.shape}, {ts.shape}, {sizes.shape}"
         )
-    if not (ks.shape[0] == ts.shape[0] == sizes.shape[0]):
+    num_cameras = ks.shape[0]
+    if not (num_cameras == ts.shape[0] == sizes.shape[0]):
         raise ValueError(
-            f"{path}: camera counts differ: intrinsics {ks.shape[0]}, extrinsics "
+            f"{path}: camera counts differ: intrinsics {num_cameras}, extrinsics "
             f"{ts.shape[0]}, image_size {sizes.shape[0]}"
         )
-    dists = [None] * ks.shape[0] if dist is None else list(dist.reshape(ks.shape[0], -1))
+    if dist is None:
+        dists = [None] * num_cameras
+    elif not (dist.ndim == 1 and num_cameras == 1) and (dist.ndim < 2 or len(dist) != num_cameras):
+        raise ValueError(
+            f"{path}: distortion: expected (C, k) coefficients, one row per camera "
+            f"(C = {num_cameras}), got shape {dist.shape}"
+        )
+    else:
+        dists = list(dist.reshape(num_cameras, -1))
     return list(ks), list(ts), list(sizes), dists
 
 
@@ -537,9 +596,15 @@ def _check_t(path: str, name: str, t) -> np.ndarray:
 
 
 def _check_size(path: str, name: str, size) -> np.ndarray:
-    s = np.asarray(size, dtype=np.float64).ravel()
+    try:
+        s = np.asarray(size, dtype=np.float64).ravel()
+    except (TypeError, ValueError):
+        s = np.empty(0)
     if s.size != 2 or not np.all(np.isfinite(s)) or np.any(s < 1) or np.any(s != np.round(s)):
-        raise ValueError(f"{path}: {name}: expected [width, height] positive integers, got {size}")
+        raise ValueError(
+            f"{path}: {name}: expected [width, height] positive integers, "
+            f"got {np.asarray(size).tolist()!r}"
+        )
     return s.astype(np.int64)
 
 
@@ -563,8 +628,7 @@ def read_actions(path: str | os.PathLike, num_frames: int | None = None) -> np.n
       ValueError: wrong number of columns or rows, or non-numeric / non-finite values.
     """
     path = os.fspath(path)
-    with open(path, newline="", encoding="utf-8-sig") as handle:
-        rows = [r for r in csv.reader(handle) if any(c.strip() for c in r)]
+    rows = [r for r in _csv_rows(path, "a CSV of actions") if any(c.strip() for c in r)]
     if rows and not all(_is_number(c) for c in rows[0]):
         rows = rows[1:]
     out = np.empty((len(rows), 6), dtype=np.float64)

@@ -456,3 +456,68 @@ def test_read_actions_no_header(tmp_path):
     values = np.arange(18.0).reshape(3, 6) * 0.1
     path.write_text("\n".join(",".join(repr(float(v)) for v in row) for row in values) + "\n\n")
     np.testing.assert_allclose(read_actions(path), values)
+
+
+def _write_npz_calibration(path, **changes):
+    arrays = {
+        "intrinsics": np.stack([K0, K1]),
+        "extrinsics": _rig(),
+        "image_size": [[256, 240]] * 2,
+    }
+    arrays.update(changes)
+    np.savez(path, **arrays)
+    return path
+
+
+def test_corrupt_calibration_files_name_the_file_and_field(tmp_path):
+    """Damaged or mistyped calibrations end in a ValueError naming the file (and the
+    field), never in an OpenCV, zipfile or NumPy exception."""
+    good = _write_npz_calibration(tmp_path / "good.npz")
+    cases = {
+        "bad.yaml": (b"garbage: [1,2\n  : x", r"bad\.yaml: not a valid OpenCV YAML/XML"),
+        "trunc.npz": (good.read_bytes()[:300], r"calibration '.*trunc\.npz' is corrupt"),
+        "text.npz": (b"abc", r"calibration '.*text\.npz' is not an \.npz archive"),
+        "binary.json": (b"\xaf\x00\x01", r"binary\.json: invalid JSON"),
+    }
+    for name, (content, message) in cases.items():
+        (tmp_path / name).write_bytes(content)
+        with pytest.raises(ValueError, match=message):
+            read_calibration(tmp_path / name)
+
+    single = tmp_path / "single.npz"
+    with open(single, "wb") as handle:
+        np.save(handle, np.eye(3))
+    with pytest.raises(ValueError, match=r"single\.npz' holds a single \.npy array"):
+        read_calibration(single)
+    odd = _write_npz_calibration(tmp_path / "odd.npz", distortion=np.zeros(3))
+    with pytest.raises(ValueError, match=r"odd\.npz: distortion: expected \(C, k\).*\(3,\)"):
+        read_calibration(odd)
+    pickled = _write_npz_calibration(tmp_path / "obj.npz", intrinsics=np.array([None], object))
+    with pytest.raises(ValueError, match=r"obj\.npz: intrinsics: expected a numeric array"):
+        read_calibration(pickled)
+    text_size = _write_npz_calibration(tmp_path / "tsize.npz", image_size=[["a", "b"]] * 2)
+    with pytest.raises(ValueError, match=r"tsize\.npz: image_size: expected numbers"):
+        read_calibration(text_size)
+    bad_size = tmp_path / "size.json"
+    bad_size.write_text(json.dumps({"cameras": [{"K": K0.tolist(), "image_size": "abc"}]}))
+    with pytest.raises(ValueError, match=r"size\.json: camera 0: image_size: .*got 'abc'"):
+        read_calibration(bad_size)
+    # One distortion row per camera still reads (and a single camera's may be flat).
+    dist = np.array([[0.1, 0.0, 0.0, 0.0, 0.0]] * 2)
+    cal = read_calibration(_write_npz_calibration(tmp_path / "d.npz", distortion=dist))
+    np.testing.assert_array_equal(cal.distortion[:, :5], dist)
+
+
+def test_unreadable_camera_files_name_the_file(tmp_path):
+    binary = tmp_path / "binary.csv"
+    binary.write_bytes(b"\xaf\x00\x01\x02")
+    with pytest.raises(ValueError, match=r"binary\.csv: expected a DeepLabCut CSV \(UTF-8"):
+        read_dlc(binary)
+    with pytest.raises(ValueError, match=r"binary\.csv: expected a CSV of actions \(UTF-8"):
+        read_actions(binary)
+    pytest.importorskip("pandas")
+    pytest.importorskip("tables")
+    not_hdf5 = tmp_path / "cam.h5"
+    not_hdf5.write_bytes(b"hello")
+    with pytest.raises(ValueError, match=r"cam\.h5: cannot read it as HDF5.*signature"):
+        read_dlc(not_hdf5)
