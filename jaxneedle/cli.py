@@ -4,6 +4,8 @@ Each command imports the module it needs lazily, so a missing optional module on
 breaks that command, and ``jaxneedle --help`` stays fast.  Bad input (a missing or
 corrupt file, a contract violation, an unknown model name) ends in ONE line on
 stderr, ``jaxneedle: error: <message>``, and exit status 2; nothing is written then.
+Any other exception is a bug: it also ends in one line (``internal error: ...``, exit
+status 1); ``--debug`` shows the traceback instead.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from jaxneedle import contract, metrics
 
 PROG = "jaxneedle"
 EXIT_OK = 0
+EXIT_INTERNAL = 1
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
 
@@ -563,7 +566,8 @@ def main(argv: Sequence[str] | None = None) -> int:
       argv: arguments without the program name; ``None`` means ``sys.argv[1:]``.
 
     Returns:
-      The exit status: 0 on success, 2 on bad input (one line on stderr), 130 when
+      The exit status: 0 on success, 2 on bad input (one line on stderr), 1 on an
+      unexpected exception (one line, or the traceback with ``--debug``), 130 when
       interrupted.  argparse usage errors and ``--help`` raise ``SystemExit`` (2 / 0).
 
     Example:
@@ -586,6 +590,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         else:
             message = str(exc) or type(exc).__name__
         return _fail(message)
+    except Exception as exc:  # a bug: still one line, unless --debug asks for the traceback
+        if args.debug:
+            raise
+        return _fail(
+            f"internal error: {type(exc).__name__}: {exc} (rerun with --debug for the traceback)",
+            EXIT_INTERNAL,
+        )
 
 
 if __name__ == "__main__":  # pragma: no cover

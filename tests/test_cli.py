@@ -210,6 +210,21 @@ def test_debug_shows_the_exception(tmp_path):
         cli.main(["--debug", "evaluate", str(tmp_path / "a.npz"), str(tmp_path / "b.npz")])
 
 
+def test_an_unexpected_exception_is_one_line_unless_debug(tmp_path, capsys, monkeypatch):
+    def broken(*args, **kwargs):
+        raise RuntimeError("something\nbroke")
+
+    monkeypatch.setitem(sys.modules, "jaxneedle.demo", types.SimpleNamespace(run_demo=broken))
+    code, out, err = run(["demo", "--out", tmp_path], capsys)
+    assert code == 1 and out == ""
+    assert err.splitlines() == [
+        "jaxneedle: error: internal error: RuntimeError: something broke "
+        "(rerun with --debug for the traceback)"
+    ]
+    with pytest.raises(RuntimeError, match="something"):
+        cli.main(["demo", "--out", str(tmp_path), "--debug"])
+
+
 def test_usage_errors_exit_2(capsys):
     for argv in ([], ["track"], ["no-such-command"], ["track", "s.npz", "-o", "o.npz", "--x"]):
         with pytest.raises(SystemExit) as info:
