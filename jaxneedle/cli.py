@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -253,6 +254,10 @@ def _cmd_from_dlc(args: argparse.Namespace) -> int:
         tail=args.tail,
         tip=args.tip,
         body=args.body,
+        individual=args.individual,
+        image_size=None if args.image_size is None else tuple(args.image_size),
+        unit_m=args.unit_m,
+        undistort=not args.no_undistort,
     )
     contract.save_sequence(out, seq)
     line, payload = _sequence_payload("from-dlc", out, contract.validate_sequence(seq))
@@ -332,25 +337,31 @@ def _add_common(parser: argparse.ArgumentParser, *, top: bool) -> None:
     )
 
 
-def _nonneg_int(text: str) -> int:
-    value = int(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected a non-negative integer, got {text}")
+def _number(text: str, kind: type, ok: Callable[[Any], bool], expected: str) -> Any:
+    """``kind(text)`` if ``ok`` of it, else argparse's usage error "expected ..., got ..."."""
+    try:
+        value = kind(text)
+    except ValueError:
+        value = None
+    if value is None or not ok(value):
+        raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}")
     return value
+
+
+def _nonneg_int(text: str) -> int:
+    return _number(text, int, lambda v: v >= 0, "a non-negative integer")
 
 
 def _pos_int(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text}")
-    return value
+    return _number(text, int, lambda v: v >= 1, "a positive integer")
+
+
+def _pos_float(text: str) -> float:
+    return _number(text, float, lambda v: math.isfinite(v) and v > 0, "a positive number")
 
 
 def _probability(text: str) -> float:
-    value = float(text)
-    if not 0.0 <= value <= 1.0:
-        raise argparse.ArgumentTypeError(f"expected a probability in [0, 1], got {text}")
-    return value
+    return _number(text, float, lambda v: 0.0 <= v <= 1.0, "a probability in [0, 1]")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -502,7 +513,33 @@ def build_parser() -> argparse.ArgumentParser:
         nargs="+",
         action="extend",
         default=None,
-        help="body-part names of points on the arc",
+        help="body-part names of points on the arc (default: every other body part of the "
+        "first file)",
+    )
+    p.add_argument(
+        "--individual",
+        metavar="NAME",
+        default=None,
+        help="for multi-animal DeepLabCut files: the individual to use",
+    )
+    p.add_argument(
+        "--image-size",
+        type=_pos_int,
+        nargs=2,
+        metavar=("W", "H"),
+        default=None,
+        help="image width and height (px) for a calibration that does not store them",
+    )
+    p.add_argument(
+        "--unit-m",
+        type=_pos_float,
+        default=1.0,
+        help="metres per length unit of the calibration's translations (0.001 for mm)",
+    )
+    p.add_argument(
+        "--no-undistort",
+        action="store_true",
+        help="keep the keypoints as detected even if the calibration has distortion",
     )
     p.add_argument("-o", "--output", metavar="SEQ.npz", required=True, help="sequence file")
 

@@ -247,7 +247,7 @@ def _table_from_columns(
             if len(individuals) > 1:
                 raise ValueError(
                     f"{path}: multi-animal file with individuals {individuals}; "
-                    "pass individual=<name> to pick one"
+                    "pass individual=<name> (CLI: --individual NAME) to pick one"
                 )
         elif individual not in individuals:
             raise ValueError(f"{path}: individual {individual!r} not in file, got {individuals}")
@@ -371,7 +371,7 @@ def read_calibration(
             if image_size is None:
                 raise ValueError(
                     f"{path}: camera {c}: no image size (expected image_width/image_height "
-                    "or image_size); pass image_size=(width, height)"
+                    "or image_size); pass image_size=(width, height) (CLI: --image-size W H)"
                 )
             size = image_size
         size_rows.append(_check_size(path, f"camera {c}: image_size", size))

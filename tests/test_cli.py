@@ -411,10 +411,52 @@ def test_from_dlc_wiring(tmp_path, capsys, monkeypatch):
         "tail": "tail",
         "tip": "tip",
         "body": ["b1", "b2"],
+        "individual": None,
+        "image_size": None,
+        "unit_m": 1.0,
+        "undistort": True,
     }
     payload = json.loads(out)
     assert payload["cameras"] == 1 and payload["body_slots"] == 2
     assert contract.load_sequence(out_path).num_cameras == 1
+    argv += ["--individual", "n2", "--image-size", "640", "480", "--unit-m", "0.001"]
+    code, _, _ = run([*argv, "--no-undistort"], capsys)
+    assert code == 0
+    assert calls[-1]["individual"] == "n2" and calls[-1]["image_size"] == (640, 480)
+    assert calls[-1]["unit_m"] == 0.001 and calls[-1]["undistort"] is False
+    for bad in (["--unit-m", "0"], ["--image-size", "640", "x"]):
+        with pytest.raises(SystemExit) as info:
+            cli.main([str(a) for a in argv] + bad)
+        assert info.value.code == 2
+        assert f"{bad[0]}: expected a positive " in capsys.readouterr().err
+
+
+def test_from_dlc_errors_name_the_cli_options(tmp_path, capsys):
+    """The library's advice to pass image_size / individual names the CLI options too,
+    and following it works."""
+    pytest.importorskip("jaxneedle.dlc")
+    from test_dlc import K0, write_dlc_csv
+
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(10, 200, size=(3, 2, 5, 2))
+    lik = np.ones((3, 2, 5))
+    write_dlc_csv(tmp_path / "multi.csv", xy, lik, individuals=["n1", "n2"])
+    mono = tmp_path / "mono.yaml"
+    fs = cv2.FileStorage(str(mono), cv2.FILE_STORAGE_WRITE)
+    fs.write("camera_matrix", K0)
+    fs.release()
+    out_path = tmp_path / "seq.npz"
+    argv = ["from-dlc", "--camera", tmp_path / "multi.csv", "--calibration", mono]
+    argv += ["--radius-m", "0.005", "--arc-rad", "2.5", "-o", out_path]
+    code, _, err = run(argv, capsys)
+    assert_one_line_error(code, err, "pass image_size=(width, height) (CLI: --image-size W H)")
+    code, _, err = run([*argv, "--image-size", "256", "240"], capsys)
+    assert_one_line_error(code, err, "pass individual=<name> (CLI: --individual NAME)")
+    code, _, err = run([*argv, "--image-size", "256", "240", "--individual", "n2"], capsys)
+    assert code == 0, err
+    seq = contract.load_sequence(out_path)
+    np.testing.assert_array_equal(seq.image_size, [[256, 240]])
+    np.testing.assert_allclose(seq.tail[:, 0], xy[:, 1, 0])
 
 
 @pytest.mark.parametrize(
