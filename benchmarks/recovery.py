@@ -13,7 +13,6 @@ Usage: ``python benchmarks/recovery.py [--seeds 8] [--particles 200] [--out FILE
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -95,7 +94,7 @@ def main(argv=None) -> int:
             "rotation_frames_median": float(np.median(rot)),
         }
     out = Path(args.out)
-    contract.write_text_atomic(out, json.dumps({"rows": rows, "summary": summary}, indent=2))
+    contract.write_text_atomic(out, contract.to_json({"rows": rows, "summary": summary}, indent=2))
     print(f"wrote {out}")
     return 0
 

@@ -17,7 +17,6 @@ Prints one table per mode and writes a JSON file with every block.
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import sys
 import time
@@ -214,7 +213,7 @@ def main(argv=None) -> int:
             f"{s['position_error_mm_first_block']:.3f}/{s['position_error_mm_last_block']:.3f} mm"
         )
     out = Path(args.out)
-    contract.write_text_atomic(out, json.dumps(report, indent=2))
+    contract.write_text_atomic(out, contract.to_json(report, indent=2))
     print(f"wrote {out}")
     return 0
 

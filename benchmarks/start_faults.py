@@ -19,7 +19,6 @@ Usage: ``python benchmarks/start_faults.py [--seeds 8] [--particles 500] [--out 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -136,7 +135,8 @@ def main(argv=None) -> int:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     contract.write_text_atomic(
-        out, json.dumps({"particles": args.particles, "rows": rows, "summary": summary}, indent=2)
+        out,
+        contract.to_json({"particles": args.particles, "rows": rows, "summary": summary}, indent=2),
     )
     print(f"wrote {out}")
     return 0

@@ -26,9 +26,7 @@ every row records its repeats and the environment records the device and version
 
 from __future__ import annotations
 
-import dataclasses
 import importlib.util
-import json
 import math
 import os
 import platform
@@ -677,20 +675,8 @@ def print_section(section: str, result: dict, command: str, stream=None) -> str:
 
 
 def write_json(path: Path, result: dict) -> None:
-    """``result`` as JSON at ``path``, written atomically."""
-    contract.write_text_atomic(path, json.dumps(result, indent=2, default=_json_default) + "\n")
-
-
-def _json_default(obj):
-    if isinstance(obj, (np.integer,)):
-        return int(obj)
-    if isinstance(obj, (np.floating,)):
-        return float(obj)
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if dataclasses.is_dataclass(obj):
-        return dataclasses.asdict(obj)
-    return str(obj)
+    """``result`` as strict JSON at ``path`` (NaN: ``null``), written atomically."""
+    contract.write_text_atomic(path, contract.to_json(result, indent=2, default=str) + "\n")
 
 
 # --------------------------------------------------------------------------- suite

@@ -11,7 +11,6 @@ status 1); ``--debug`` shows the traceback instead.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 from collections.abc import Callable, Sequence
@@ -38,22 +37,10 @@ class _Formatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaults
 # --------------------------------------------------------------------------------------
 
 
-def _json_default(obj: Any) -> Any:
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, Path):
-        return str(obj)
-    if isinstance(obj, tuple | set):
-        return list(obj)
-    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
-
-
 def _emit(args: argparse.Namespace, line: str, payload: dict[str, Any]) -> None:
     """Prints the command's summary: one JSON object with ``--json``, else ``line``."""
     if args.json:
-        print(json.dumps(payload, default=_json_default, allow_nan=True))
+        print(contract.to_json(payload))
     else:
         print(line)
 

@@ -20,9 +20,12 @@ starts with the offending key, or with ``path`` for problems with the file itsel
 
 from __future__ import annotations
 
+import dataclasses
+import json
+import math
 import os
 import secrets
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any, NamedTuple
 
@@ -754,6 +757,41 @@ def write_text_atomic(path: str | os.PathLike[str], text: str) -> Path:
     target = Path(os.fspath(path))
     target.parent.mkdir(parents=True, exist_ok=True)
     return _atomic_write(target, lambda fh: fh.write(text), mode="w")
+
+
+def json_safe(obj: Any, default: Callable[[Any], Any] | None = None) -> Any:
+    """``obj`` in JSON's types: NumPy arrays and scalars, tuples, sets and dataclasses
+    become lists, numbers and dicts, paths strings, and every NaN or infinity ``None``
+    (JSON has no such numbers).  Other objects go through ``default`` (as in
+    `json.dumps`), or raise ``TypeError``."""
+    if isinstance(obj, float | np.floating):
+        return float(obj) if math.isfinite(obj) else None
+    if obj is None or isinstance(obj, str | int | bool):
+        return obj
+    if isinstance(obj, np.generic | np.ndarray):
+        return json_safe(obj.tolist(), default)
+    if isinstance(obj, Mapping):
+        return {
+            (k.item() if isinstance(k, np.generic) else k): json_safe(v, default)
+            for k, v in obj.items()
+        }
+    if isinstance(obj, list | tuple | set):
+        return [json_safe(v, default) for v in obj]
+    if isinstance(obj, os.PathLike):
+        return os.fspath(obj)
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return json_safe(dataclasses.asdict(obj), default)
+    if default is None:
+        raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+    return json_safe(default(obj), default)
+
+
+def to_json(
+    obj: Any, *, indent: int | None = None, default: Callable[[Any], Any] | None = None
+) -> str:
+    """``obj`` as strict JSON text (`json_safe`: NaN and infinities are ``null``), which
+    every JSON parser reads; the encoder of every JSON the package prints or writes."""
+    return json.dumps(json_safe(obj, default), indent=indent, allow_nan=False)
 
 
 def _atomic_savez(

@@ -8,7 +8,6 @@ Nothing is downloaded.
 
 from __future__ import annotations
 
-import json
 import os
 import time
 from pathlib import Path
@@ -19,7 +18,7 @@ from jaxneedle import contract
 
 
 def _write_json(path: Path, payload: dict) -> None:
-    contract.write_text_atomic(path, json.dumps(payload, indent=2))
+    contract.write_text_atomic(path, contract.to_json(payload, indent=2))
 
 
 def run_demo(

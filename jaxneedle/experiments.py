@@ -35,7 +35,6 @@ detections are noise-free and the filter's likelihood uses ``ZERO_NOISE_FILTER_S
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
 import re
@@ -687,7 +686,7 @@ def reproduce(
         "paper_table2": {str(k): v for k, v in PAPER_TABLE2.items()},
         "wall_s": wall,
     }
-    contract.write_text_atomic(out / "results.json", json.dumps(payload, indent=1))
+    contract.write_text_atomic(out / "results.json", contract.to_json(payload, indent=1))
     met = sum(bool(v) for k, v in targets.items() if k != "cells_checked" and v is not None)
     checked = sum(1 for k, v in targets.items() if k != "cells_checked" and v is not None)
     return {

@@ -38,6 +38,18 @@ def test_suite_quick_smoke(tmp_path):
         bench.run_suite(tmp_path, sections=("nope",))
 
 
+def test_write_json_is_strict_json(tmp_path):
+    """A NaN timing (e.g. a section that did not run) is null in the JSON; objects that
+    JSON has no type for are written as their str, as before."""
+    path = tmp_path / "s.json"
+    bench.write_json(path, {"ms": np.float64(np.nan), "rows": [{"x": math.inf}], "d": jax.numpy})
+    text = path.read_text()
+    assert "NaN" not in text and "Infinity" not in text
+    data = json.loads(text)
+    assert data["ms"] is None and data["rows"] == [{"x": None}]
+    assert data["d"] == str(jax.numpy)
+
+
 def test_sections_tiny(tmp_path):
     """Every other section runs at tiny sizes and reports what its table shows."""
     pre = bench.bench_presets(

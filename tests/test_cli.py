@@ -114,6 +114,21 @@ def test_evaluate_json_and_skip(files, capsys):
     assert code == 0 and json.loads(out2) == payload
 
 
+def test_json_summary_is_strict_json_with_nan(files, capsys):
+    """A NaN in the summary (here: a result with a NaN pose, which the contract allows)
+    is printed as null, so that any JSON parser reads --json output."""
+    result = contract.load_result(files.out)
+    pose = result.pose.copy()
+    pose[3, 0] = np.nan
+    nan_out = contract.save_result(files.dir / "nan.npz", result._replace(pose=pose))
+    code, out, _ = run(["--json", "evaluate", files.seq, nan_out], capsys)
+    assert code == 0
+    assert "NaN" not in out
+    payload = json.loads(out, parse_constant=lambda name: pytest.fail(f"not JSON: {name}"))
+    assert payload["position_mm"]["final"] is None and payload["position_mm"]["mean"] is None
+    assert payload["rotation_deg"]["final"] == pytest.approx(1.0)
+
+
 def test_evaluate_without_ground_truth(files, capsys):
     no_gt = contract.save_sequence(files.dir / "nogt.npz", make_sequence(with_gt_pose=False))
     code, _, err = run(["evaluate", no_gt, files.out], capsys)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 
 import numpy as np
@@ -596,6 +597,39 @@ def test_text_writes_are_atomic_and_create_the_directory(tmp_path, monkeypatch):
         contract.write_text_atomic(path, "σ partial")
     assert path.read_text(encoding="utf-8") == '{"a": 1}\n'
     assert os.listdir(path.parent) == ["results.json"]
+
+
+def _strict_json(text: str):
+    """json.loads that refuses NaN / Infinity, as JavaScript's JSON.parse does."""
+
+    def refuse(name):
+        raise ValueError(f"not JSON: {name}")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+def test_to_json_is_strict_json(tmp_path):
+    """Non-finite floats (Python or NumPy, nested anywhere) become null; NumPy arrays,
+    scalars, tuples and paths become JSON types; an unknown object is a TypeError unless
+    a default converts it."""
+    payload = {
+        "a": float("nan"),
+        "b": [1.5, np.float32(np.inf), (np.float64(-np.inf), 2)],
+        "c": {"d": np.array([[1.0, np.nan], [3.0, 4.0]]), np.int64(7): np.bool_(True)},
+        "e": tmp_path,
+        "f": np.int64(3),
+    }
+    text = contract.to_json(payload, indent=1)
+    assert _strict_json(text) == {
+        "a": None,
+        "b": [1.5, None, [None, 2]],
+        "c": {"d": [[1.0, None], [3.0, 4.0]], "7": True},
+        "e": str(tmp_path),
+        "f": 3,
+    }
+    with pytest.raises(TypeError, match="not JSON serialisable: object"):
+        contract.to_json({"x": object()})
+    assert _strict_json(contract.to_json({"x": object()}, default=lambda o: "obj")) == {"x": "obj"}
 
 
 # --------------------------------------------------------------------------------------
