@@ -715,7 +715,9 @@ def check_output_path(path: str | os.PathLike[str]) -> Path:
 
     Raises:
       ContractError: ``"path: ..."`` if the name does not end in ``.npz``, is a
-        directory, or its directory does not exist.
+        directory, or its directory does not exist or cannot be written to (tried by
+        creating and removing an empty hidden file there: permissions alone do not
+        tell, e.g. for root or on a read-only file system).
     """
     target = Path(os.fspath(path))
     if target.suffix != ".npz":
@@ -725,6 +727,14 @@ def check_output_path(path: str | os.PathLike[str]) -> Path:
     parent = target.parent
     if not parent.is_dir():
         raise ContractError(f"path: directory {str(parent)!r} does not exist")
+    probe = parent / f".{target.name}.{secrets.token_hex(8)}.probe"
+    try:
+        os.close(os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600))
+    except OSError as exc:
+        raise ContractError(
+            f"path: cannot write to directory {str(parent)!r} ({exc.strerror or exc})"
+        ) from exc
+    os.unlink(probe)
     return target
 
 
@@ -732,9 +742,13 @@ def _atomic_write(target: Path, write, mode: str = "wb") -> Path:
     """Writes ``target`` atomically: ``write(fh)`` fills a fresh temporary file in the
     target directory (created with mode 0o666 minus the umask, like an ordinary file),
     which is flushed and ``fsync``-ed, then ``os.replace``-d onto ``target``; on any
-    failure the temporary file is removed and an existing ``target`` is left untouched."""
+    failure the temporary file is removed and an existing ``target`` is left untouched.
+    A temporary file that cannot be created raises ``ContractError`` naming ``target``."""
     tmp = target.parent / f".{target.name}.{secrets.token_hex(8)}.tmp"
-    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+    try:
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+    except OSError as exc:  # the directory is not writable: name the target, not tmp
+        raise ContractError(f"path: cannot write {str(target)!r} ({exc.strerror or exc})") from exc
     try:
         with os.fdopen(fd, mode, **({} if "b" in mode else {"encoding": "utf-8"})) as fh:
             write(fh)

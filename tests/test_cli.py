@@ -193,6 +193,18 @@ def test_bad_output_name_fails_before_any_work(files, capsys, monkeypatch):
     assert_one_line_error(code, err, "path: expected a file name ending in .npz")
     code, _, err = run(["track", files.seq, "-o", files.dir / "no/dir/r.npz"], capsys)
     assert_one_line_error(code, err, "path: directory")
+    locked = files.dir / "locked"
+    locked.mkdir()
+    real_open = os.open
+
+    def refusing_open(path, flags, *args, **kwargs):  # as a read-only directory does
+        if os.path.dirname(os.fspath(path)) == str(locked) and flags & os.O_CREAT:
+            raise PermissionError(13, "Permission denied", os.fspath(path))
+        return real_open(path, flags, *args, **kwargs)
+
+    monkeypatch.setattr(contract.os, "open", refusing_open)
+    code, _, err = run(["track", files.seq, "-o", locked / "r.npz"], capsys)
+    assert_one_line_error(code, err, f"path: cannot write to directory '{locked}'")
 
 
 def test_unknown_model_name(files, capsys):

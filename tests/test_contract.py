@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 
 import numpy as np
 import pytest
@@ -530,6 +531,40 @@ def test_save_refuses_bad_paths_and_invalid_sequences(tmp_path):
     with pytest.raises(ContractError, match=r"^needle_arc: "):
         save_sequence(tmp_path / "seq.npz", seq._replace(needle_arc=7.0))
     assert os.listdir(tmp_path) == []
+
+
+def _unwritable(monkeypatch, directory):
+    """Makes creating files in ``directory`` fail as in a read-only one (permission
+    bits do not stop root, so the test does not rely on them)."""
+    real_open = os.open
+
+    def refusing_open(path, flags, *args, **kwargs):
+        if os.path.dirname(os.fspath(path)) == str(directory) and flags & os.O_CREAT:
+            raise PermissionError(13, "Permission denied", os.fspath(path))
+        return real_open(path, flags, *args, **kwargs)
+
+    monkeypatch.setattr(contract.os, "open", refusing_open)
+
+
+def test_unwritable_directory_is_refused_naming_it(tmp_path, monkeypatch):
+    locked = tmp_path / "locked"
+    locked.mkdir()
+    _unwritable(monkeypatch, locked)
+    message = rf"^path: cannot write to directory '{re.escape(str(locked))}' \(Permission denied\)$"
+    with pytest.raises(ContractError, match=message):
+        contract.check_output_path(locked / "out.npz")
+    with pytest.raises(ContractError, match=message):
+        save_sequence(locked / "seq.npz", make_sequence())
+    with pytest.raises(ContractError, match=message):
+        save_result(locked / "out.npz", make_result())
+    # A text write (no check_output_path first) names its target, not the temporary file.
+    with pytest.raises(
+        ContractError, match=rf"^path: cannot write '{re.escape(str(locked))}/r\.json' \("
+    ):
+        contract.write_text_atomic(locked / "r.json", "{}")
+    assert os.listdir(locked) == []
+    contract.check_output_path(tmp_path / "fine.npz")  # the probe leaves nothing behind
+    assert os.listdir(tmp_path) == ["locked"]
 
 
 def test_file_mode_follows_the_umask(tmp_path):
