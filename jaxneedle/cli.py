@@ -87,6 +87,12 @@ def _cmd_track(args: argparse.Namespace) -> int:
         kwargs["motion_std"] = tuple(args.motion_std)
     if args.init_std is not None:
         kwargs["init_std"] = tuple(args.init_std)
+        if seq.init_pose is None:
+            _warn(
+                f"--init-std is ignored: {args.sequence} has no init_pose, so the filter "
+                "starts from the detections with their own spread ('jaxneedle simulate "
+                "--init-pose' writes an init_pose)"
+            )
     if args.resample is not None:
         kwargs["resampling"] = args.resample
     result = track(seq, **kwargs)
@@ -120,8 +126,13 @@ def _cmd_track(args: argparse.Namespace) -> int:
     payload["status_counts"] = counts
     _emit(args, line, payload)
     for warning in _track_warnings(counts, frames, result.model):
-        print(f"{PROG}: warning: {warning}", file=sys.stderr)
+        _warn(warning)
     return EXIT_OK
+
+
+def _warn(message: str) -> None:
+    """One ``jaxneedle: warning: ...`` line on stderr (also under ``--quiet``)."""
+    print(f"{PROG}: warning: {_one_line(message)}", file=sys.stderr)
 
 
 #: Share of a run's frames flagged inconsistent, or with collapsed weights, from which
@@ -212,6 +223,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         "seed": args.seed,
         "render": args.render,
         "detection_image": args.detection_image,
+        "include_init_pose": args.init_pose,
     }
     optional = {
         "radius_m": args.radius_m,
@@ -412,7 +424,10 @@ def build_parser() -> argparse.ArgumentParser:
         nargs=2,
         metavar=("POS_M", "ROT_RAD"),
         default=None,
-        help="initial prior std: position (m), rotation (rad); library default if unset",
+        help="prior std around the sequence's init_pose: position (m), rotation (rad); "
+        "library default if unset. A sequence without init_pose (the usual case) starts "
+        "from the detections with their own spread: the option is then ignored, with a "
+        "warning",
     )
     p.add_argument(
         "--resample",
@@ -458,6 +473,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--drop", type=_probability, default=None, help="probability of a missed keypoint"
+    )
+    p.add_argument(
+        "--init-pose",
+        action="store_true",
+        help="also write init_pose (the true pose of frame 0), the prior mean that "
+        "'track --init-std' spreads around",
     )
     p.add_argument("--render", action="store_true", help="also render detection_image (for 'nccs')")
     p.add_argument(

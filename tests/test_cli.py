@@ -356,6 +356,27 @@ def test_track_wiring_summary_and_result(files, capsys, monkeypatch):
     assert payload["rotation_error_deg"] == pytest.approx(3.0, abs=1e-9)
 
 
+def test_track_warns_that_init_std_needs_an_init_pose(files, capsys, monkeypatch):
+    """--init-std only spreads the prior around the sequence's init_pose: without one
+    (the automatic start) it is ignored, and track says so on stderr, even --quiet."""
+    est = perturbed_pose(files.sequence.gt_pose, [1.0] * 4, [1.0] * 4)
+    fake = types.SimpleNamespace(track=lambda seq, **kwargs: result_for(est))
+    monkeypatch.setitem(sys.modules, "jaxneedle.api", fake)
+    argv = ["--quiet", "track", files.seq, "-o", files.dir / "r.npz", "--init-std", "0.5", "3"]
+    code, _, err = run(argv, capsys)
+    assert code == 0 and err == ""  # the sequence has an init_pose
+    bare = contract.save_sequence(files.dir / "bare.npz", files.sequence._replace(init_pose=None))
+    code, _, err = run([*argv[:2], bare, *argv[3:]], capsys)
+    assert code == 0
+    assert err.splitlines() == [
+        f"jaxneedle: warning: --init-std is ignored: {bare} has no init_pose, so the filter "
+        "starts from the detections with their own spread ('jaxneedle simulate --init-pose' "
+        "writes an init_pose)"
+    ]
+    code, _, err = run([*argv[:2], bare, *argv[3:5]], capsys)
+    assert code == 0 and err == ""  # no --init-std, nothing to warn about
+
+
 def test_track_library_error_writes_nothing(files, capsys, monkeypatch):
     def bad_model(seq, **kwargs):
         raise ValueError(f"model: unknown model {kwargs['model']!r}")
@@ -389,12 +410,13 @@ def test_simulate_wiring(tmp_path, capsys, monkeypatch):
         "seed": 4,
         "render": False,
         "detection_image": "segmentation",
+        "include_init_pose": False,
     }
     assert f"wrote {out_path} (3 frames, 2 cameras, 3 body slots)" in out
     np.testing.assert_array_equal(contract.load_sequence(out_path).tail, seq.tail)
     argv = ["simulate", "-o", out_path, "--scene", "hd", "--frames", "3", "--sigma", "0.5"]
     argv += ["--radius-m", "0.01", "--arc-rad", "3.1", "--outliers", "0.1", "--drop", "0.2"]
-    code, _, _ = run([*argv, "--render", "--detection-image", "keypoints"], capsys)
+    code, _, _ = run([*argv, "--render", "--detection-image", "keypoints", "--init-pose"], capsys)
     assert code == 0
     assert calls[-1] == {
         "scene": "hd",
@@ -404,6 +426,7 @@ def test_simulate_wiring(tmp_path, capsys, monkeypatch):
         "seed": 0,
         "render": True,
         "detection_image": "keypoints",
+        "include_init_pose": True,
         "radius_m": 0.01,
         "arc_rad": 3.1,
         "outlier_rate": 0.1,
