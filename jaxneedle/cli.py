@@ -213,6 +213,10 @@ def _sequence_payload(command: str, out: Path, seq: contract.Sequence) -> tuple[
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
+    if args.detection_image is not None and not args.render:
+        raise ValueError(
+            "--detection-image: only used with --render (the detection image is rendered)"
+        )
     out = contract.check_output_path(args.output)
     simulate = _import("jaxneedle.simulator", "simulate", "simulate")
     kwargs: dict[str, Any] = {
@@ -222,7 +226,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         "sigma_px": args.sigma,
         "seed": args.seed,
         "render": args.render,
-        "detection_image": args.detection_image,
+        "detection_image": args.detection_image or "segmentation",
         "include_init_pose": args.init_pose,
     }
     optional = {
@@ -484,9 +488,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--detection-image",
         choices=("segmentation", "keypoints"),
-        default="segmentation",
-        help="with --render: a segmentation mask of the arc, or a keypoint score map of "
-        "the detections (Table I's setting)",
+        default=None,
+        help="with --render: a segmentation mask of the arc (default), or a keypoint score "
+        "map of the detections (Table I's setting)",
     )
 
     p = add(

@@ -434,6 +434,13 @@ def test_simulate_wiring(tmp_path, capsys, monkeypatch):
     }
     with pytest.raises(SystemExit):
         cli.main(["simulate", "-o", str(out_path), "--drop", "1.5"])
+    assert "--drop: expected a probability in [0, 1], got '1.5'" in capsys.readouterr().err
+    calls.clear()
+    code, _, err = run(
+        ["simulate", "-o", tmp_path / "kp.npz", "--detection-image", "keypoints"], capsys
+    )
+    assert_one_line_error(code, err, "--detection-image: only used with --render")
+    assert calls == [] and not (tmp_path / "kp.npz").exists()
 
 
 def test_from_dlc_wiring(tmp_path, capsys, monkeypatch):
