@@ -670,12 +670,19 @@ class Tracker:
     """Online tracker: one compiled ``step`` per frame, no retrace across frames.
 
     Args:
-      scene: a ``Sequence`` (its cameras and needle are used; detections ignored) or a
-        dict with ``intrinsics``, ``extrinsics``, ``image_size``, ``needle_radius``,
-        ``needle_arc``.
-      num_body: body-point slots per camera per frame (M).
-      init_pose: prior mean; None to initialise from the first usable detections.
-      Other options as in ``track``.
+      scene: a ``Sequence`` (its cameras, needle, M and ``init_pose`` are used; its
+        detections ignored) or a dict with ``intrinsics``, ``extrinsics``,
+        ``image_size``, ``needle_radius``, ``needle_arc``.
+      num_body: body-point slots per camera per frame (M); None (default): the
+        sequence's M, or 3 for a dict scene.
+      init_pose: prior mean; None (default): the sequence's ``init_pose``; without one
+        (a dict scene, or a sequence without ``init_pose``) the tracker initialises from
+        the first usable detections (pass ``sequence._replace(init_pose=None)`` for that
+        with a sequence that has one).
+      Other options as in ``track``: ``Tracker(sequence)`` fed
+      ``frame_detections(sequence, t)`` gives the estimates of ``track(sequence)`` when
+      the sequence has an ``init_pose`` (without one, the online start reads only the
+      first usable frame, the offline one a window of frames).
 
     Models that read images (``nccs``) take each frame's detection image in
     ``update(..., detection_image=...)``; every camera must then have the same
@@ -696,13 +703,13 @@ class Tracker:
         motion_std=None,
         init_pose=None,
         init_std=None,
-        num_body: int = 3,
+        num_body: int | None = None,
         resampling: str = "stratified",
         ess_threshold: float = 0.5,
         obs_params: ObsParams | None = None,
         reinit_after: int | None = None,
     ):
-        self._template = _scene_template(scene, _check_int("num_body", num_body, 0), init_pose)
+        self._template = _scene_template(scene, num_body, init_pose)
         self._opts = make_options(
             self._template.num_cameras,
             model,
@@ -852,16 +859,25 @@ class Tracker:
         )
 
 
-def _scene_template(scene, num_body: int, init_pose) -> Sequence:
+#: ``Tracker``'s body-point slots (M) for a dict scene.
+DEFAULT_NUM_BODY = 3
+
+
+def _scene_template(scene, num_body: int | None, init_pose) -> Sequence:
+    """The tracker's one-frame template sequence: ``scene``'s cameras and needle, no
+    detections; a ``Sequence`` scene's M and ``init_pose`` are the defaults."""
     if isinstance(scene, Sequence):
-        base = scene
-        c = base.num_cameras
-        get = base._asdict().get
+        c = scene.num_cameras
+        get = scene._asdict().get
+        num_body = scene.num_body if num_body is None else num_body
+        init_pose = scene.init_pose if init_pose is None else init_pose
     elif isinstance(scene, dict):
         get = scene.get
         c = int(np.asarray(get("intrinsics")).shape[0]) if get("intrinsics") is not None else 0
+        num_body = DEFAULT_NUM_BODY if num_body is None else num_body
     else:
         raise ValueError(f"scene: expected a Sequence or a dict, got {type(scene).__name__}")
+    num_body = _check_int("num_body", num_body, 0)
     tmpl = Sequence(
         intrinsics=get("intrinsics"),
         extrinsics=get("extrinsics"),

@@ -218,11 +218,19 @@ def test_tracker_update_does_not_retrace():
 
 def test_tracker_online_equals_offline_track():
     """Online ``Tracker.update`` frame by frame and offline ``track`` run the same step
-    on the same key stream: identical estimates."""
-    sim = simulate(scene="paper", motion="moving", num_frames=12, seed=3, include_init_pose=True)
+    on the same key stream: identical estimates.  ``Tracker(sequence)`` takes the
+    sequence's M (5 here, not the dict scenes' 3) and its init_pose."""
+    sim = simulate(
+        scene="paper", motion="moving", num_frames=12, seed=3, num_body=5, include_init_pose=True
+    )
     seq = sim.sequence
     offline = jn.track(seq, num_particles=128, seed=4, chunk_size=8)
-    tracker = jn.Tracker(seq, num_particles=128, seed=4, init_pose=seq.init_pose)
+    tracker = jn.Tracker(seq, num_particles=128, seed=4)
+    assert tracker._template.num_body == 5
+    np.testing.assert_array_equal(tracker._template.init_pose, seq.init_pose)
+    keys = ("intrinsics", "extrinsics", "image_size", "needle_radius", "needle_arc")
+    from_dict = jn.Tracker({k: getattr(seq, k) for k in keys}, num_particles=128)
+    assert from_dict._template.num_body == 3 and from_dict._template.init_pose is None
     online = [tracker.update(contract.frame_detections(seq, t), seq.actions[t]) for t in range(12)]
     np.testing.assert_allclose(np.stack([e.pose for e in online]), offline.pose, atol=1e-6)
     np.testing.assert_allclose(np.stack([e.ess for e in online]), offline.ess, rtol=1e-5)
