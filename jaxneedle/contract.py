@@ -773,6 +773,14 @@ def write_text_atomic(path: str | os.PathLike[str], text: str) -> Path:
     return _atomic_write(target, lambda fh: fh.write(text), mode="w")
 
 
+def write_atomic(path: str | os.PathLike[str], write: Callable[[Any], Any]) -> Path:
+    """Writes a binary file atomically, creating its directory: ``write(fh)`` fills the
+    open file, e.g. ``lambda fh: fig.savefig(fh, format="png")``."""
+    target = Path(os.fspath(path))
+    target.parent.mkdir(parents=True, exist_ok=True)
+    return _atomic_write(target, write)
+
+
 def json_safe(obj: Any, default: Callable[[Any], Any] | None = None) -> Any:
     """``obj`` in JSON's types: NumPy arrays and scalars, tuples, sets and dataclasses
     become lists, numbers and dicts, paths strings, and every NaN or infinity ``None``

@@ -490,6 +490,11 @@ def _targets(cfg: ExperimentConfig, cells: dict, regrasp: dict) -> dict:
     }
 
 
+def _save_figure(fig, path: Path) -> None:
+    """``fig`` as a PNG at ``path``, written atomically (never a partial image)."""
+    contract.write_atomic(path, lambda fh: fig.savefig(fh, format="png", dpi=110))
+
+
 def _plots(cfg: ExperimentConfig, cells: dict, regrasp: dict, out: Path) -> list[str]:
     try:
         import matplotlib
@@ -520,7 +525,7 @@ def _plots(cfg: ExperimentConfig, cells: dict, regrasp: dict, out: Path) -> list
             ax.set_ylabel(label)
             ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(out / "table1.png", dpi=110)
+    _save_figure(fig, out / "table1.png")
     plt.close(fig)
     files.append("table1.png")
 
@@ -542,7 +547,7 @@ def _plots(cfg: ExperimentConfig, cells: dict, regrasp: dict, out: Path) -> list
                 ax.set_title(f"{motion}, σ={s:g} px")
                 ax.legend(fontsize=7)
         fig.tight_layout()
-        fig.savefig(out / "pcrb.png", dpi=110)
+        _save_figure(fig, out / "pcrb.png")
         plt.close(fig)
         files.append("pcrb.png")
 
@@ -557,7 +562,7 @@ def _plots(cfg: ExperimentConfig, cells: dict, regrasp: dict, out: Path) -> list
     ax.set_ylim(0, 105)
     ax.legend()
     fig.tight_layout()
-    fig.savefig(out / "regrasp.png", dpi=110)
+    _save_figure(fig, out / "regrasp.png")
     plt.close(fig)
     files.append("regrasp.png")
     return files

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import re
@@ -156,3 +157,37 @@ def test_table_rows_map_to_presets_and_detection_images():
     assert "nccs-seg" in experiments.FULL.models
     with pytest.raises(ValueError, match="models"):
         experiments.ExperimentConfig(models=("2pt+em", "no-such-model"))
+
+
+def test_plots_are_written_atomically(tmp_path, monkeypatch):
+    """The figures go through a temporary file and os.replace: a failing savefig leaves
+    neither a partial PNG nor a temporary file behind."""
+    pytest.importorskip("matplotlib")
+    import matplotlib.figure
+
+    cfg = dataclasses.replace(
+        experiments.QUICK, models=("2pt+em",), sigmas_px=(1.0,), motions=("moving",)
+    )
+    per_frame = {
+        f"{kind}_{name}_per_frame": [1.0, 0.5, 0.4]
+        for kind in ("rmse", "pcrb")
+        for name in ("pos_mm", "ori_deg")
+    }
+    stats = {"pos_mm_mean": 1.0, "pos_mm_std": 0.1, "ori_deg_mean": 2.0, "ori_deg_std": 0.2}
+    cells = {"moving": {"2pt+em": {"1.0": {**stats, **per_frame}}}}
+    regrasp = {"1.0": {"sigma_px": 1.0, "success_rate_pct": 90.0, "paper_pct": 80.0}}
+    files = experiments._plots(cfg, cells, regrasp, tmp_path)
+    assert files == ["table1.png", "pcrb.png", "regrasp.png"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(files)
+    for name in files:
+        assert (tmp_path / name).read_bytes().startswith(b"\x89PNG")
+
+    def half_savefig(self, fh, **kwargs):
+        fh.write(b"\x89PNG partial")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", half_savefig)
+    broken = tmp_path / "broken"
+    with pytest.raises(OSError, match="disk full"):
+        experiments._plots(cfg, cells, regrasp, broken)
+    assert list(broken.iterdir()) == []
