@@ -72,8 +72,21 @@ def _import(module: str, name: str, command: str) -> Callable[..., Any]:
 # --------------------------------------------------------------------------------------
 
 
+def _output_path(output: str, *inputs: str | None) -> Path:
+    """The checked output path (`contract.check_output_path`), which must not be one of
+    the command's input files: writing it would replace that input."""
+    out = contract.check_output_path(output)
+    for given in inputs:
+        if given is not None and Path(given).resolve() == out.resolve():
+            raise ValueError(
+                f"-o/--output: {output} is also an input file ({given}); writing the "
+                "output would replace it, pick another name"
+            )
+    return out
+
+
 def _cmd_track(args: argparse.Namespace) -> int:
-    out = contract.check_output_path(args.output)
+    out = _output_path(args.output, args.sequence)
     seq = contract.load_sequence(args.sequence)
     track = _import("jaxneedle.api", "track", "track")
     kwargs: dict[str, Any] = {
@@ -245,7 +258,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def _cmd_from_dlc(args: argparse.Namespace) -> int:
-    out = contract.check_output_path(args.output)
+    out = _output_path(args.output, *args.camera, args.calibration, args.actions)
     sequence_from_dlc = _import("jaxneedle.dlc", "sequence_from_dlc", "from-dlc")
     seq = sequence_from_dlc(
         camera_files=list(args.camera),

@@ -207,6 +207,24 @@ def test_bad_output_name_fails_before_any_work(files, capsys, monkeypatch):
     assert_one_line_error(code, err, f"path: cannot write to directory '{locked}'")
 
 
+def test_output_that_is_an_input_is_refused(files, capsys, monkeypatch):
+    def never(*args, **kwargs):
+        raise AssertionError("must not run")
+
+    monkeypatch.setitem(sys.modules, "jaxneedle.api", types.SimpleNamespace(track=never))
+    monkeypatch.setitem(
+        sys.modules, "jaxneedle.dlc", types.SimpleNamespace(sequence_from_dlc=never)
+    )
+    before = files.seq.read_bytes()
+    monkeypatch.chdir(files.dir)
+    code, _, err = run(["track", files.seq, "-o", "./seq.npz"], capsys)
+    assert_one_line_error(code, err, f"-o/--output: ./seq.npz is also an input file ({files.seq})")
+    assert files.seq.read_bytes() == before
+    argv = ["from-dlc", "--camera", "a.csv", "--calibration", "calib.npz", "--radius-m", "0.01"]
+    code, _, err = run([*argv, "--arc-rad", "2", "-o", "calib.npz"], capsys)
+    assert_one_line_error(code, err, "-o/--output: calib.npz is also an input file (calib.npz)")
+
+
 def test_unknown_model_name(files, capsys):
     pytest.importorskip("jaxneedle.api")
     out_path = files.dir / "unknown.npz"
