@@ -29,7 +29,13 @@ EXIT_INTERRUPTED = 130
 
 
 class _Formatter(argparse.RawDescriptionHelpFormatter, argparse.ArgumentDefaultsHelpFormatter):
-    """Keeps the epilog's example lines and shows defaults."""
+    """Keeps the epilog's example lines and shows defaults, except ``None``: an option
+    left unset has a real default that its help text states in words."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        if action.default is None:
+            return action.help
+        return super()._get_help_string(action)
 
 
 # --------------------------------------------------------------------------------------
@@ -241,13 +247,10 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         "render": args.render,
         "detection_image": args.detection_image or "segmentation",
         "include_init_pose": args.init_pose,
-    }
-    optional = {
-        "radius_m": args.radius_m,
-        "arc_rad": args.arc_rad,
         "outlier_rate": args.outliers,
         "drop_rate": args.drop,
     }
+    optional = {"radius_m": args.radius_m, "arc_rad": args.arc_rad}
     kwargs.update({k: v for k, v in optional.items() if v is not None})
     sim = simulate(**kwargs)
     seq = sim.sequence
@@ -372,6 +375,10 @@ def _pos_int(text: str) -> int:
     return _number(text, int, lambda v: v >= 1, "a positive integer")
 
 
+def _trials(text: str) -> int:
+    return _number(text, int, lambda v: v >= 2, "an integer >= 2 (a spread needs two trials)")
+
+
 def _pos_float(text: str) -> float:
     return _number(text, float, lambda v: math.isfinite(v) and v > 0, "a positive number")
 
@@ -433,7 +440,8 @@ def build_parser() -> argparse.ArgumentParser:
         nargs=2,
         metavar=("POS_M", "ROT_RAD"),
         default=None,
-        help="motion noise std per step: position (m), rotation (rad); library default if unset",
+        help="motion noise std per step: position (m), rotation (rad) (default: the "
+        "library's, 1e-4 1e-3)",
     )
     p.add_argument(
         "--init-std",
@@ -441,16 +449,16 @@ def build_parser() -> argparse.ArgumentParser:
         nargs=2,
         metavar=("POS_M", "ROT_RAD"),
         default=None,
-        help="prior std around the sequence's init_pose: position (m), rotation (rad); "
-        "library default if unset. A sequence without init_pose (the usual case) starts "
-        "from the detections with their own spread: the option is then ignored, with a "
-        "warning",
+        help="prior std around the sequence's init_pose: position (m), rotation (rad) "
+        "(default: the library's, 0.002 0.05). A sequence without init_pose (the usual "
+        "case) starts from the detections with their own spread: the option is then "
+        "ignored, with a warning",
     )
     p.add_argument(
         "--resample",
         choices=("stratified", "systematic"),
         default=None,
-        help="resampling scheme; library default if unset",
+        help="resampling scheme (default: stratified, the paper's)",
     )
     p.add_argument(
         "--ess-threshold",
@@ -483,13 +491,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=_pos_int, default=60, help="number of frames")
     p.add_argument("--sigma", type=float, default=1.0, help="keypoint noise std (px)")
     p.add_argument("--seed", type=int, default=0, help="random seed")
-    p.add_argument("--radius-m", type=float, default=None, help="needle radius (m)")
-    p.add_argument("--arc-rad", type=float, default=None, help="needle arc, tail to tip (rad)")
     p.add_argument(
-        "--outliers", type=_probability, default=None, help="probability of an outlier keypoint"
+        "--radius-m", type=float, default=None, help="needle radius (m) (default: the scene's)"
     )
     p.add_argument(
-        "--drop", type=_probability, default=None, help="probability of a missed keypoint"
+        "--arc-rad",
+        type=float,
+        default=None,
+        help="needle arc, tail to tip (rad) (default: the scene's)",
+    )
+    p.add_argument(
+        "--outliers", type=_probability, default=0.0, help="probability of an outlier keypoint"
+    )
+    p.add_argument(
+        "--drop", type=_probability, default=0.0, help="probability of a missed keypoint"
     )
     p.add_argument(
         "--init-pose",
@@ -523,7 +538,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--calibration", metavar="CALIB", required=True, help="camera calibration")
     p.add_argument("--radius-m", type=float, required=True, help="needle radius (m)")
     p.add_argument("--arc-rad", type=float, required=True, help="needle arc, tail to tip (rad)")
-    p.add_argument("--actions", metavar="CSV", default=None, help="robot actions per frame")
+    p.add_argument(
+        "--actions",
+        metavar="CSV",
+        default=None,
+        help="robot actions per frame (default: none, zero actions)",
+    )
     p.add_argument(
         "--likelihood-threshold",
         type=_probability,
@@ -545,7 +565,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--individual",
         metavar="NAME",
         default=None,
-        help="for multi-animal DeepLabCut files: the individual to use",
+        help="for multi-animal DeepLabCut files: the individual to use (default: the "
+        "file's only one)",
     )
     p.add_argument(
         "--image-size",
@@ -553,7 +574,8 @@ def build_parser() -> argparse.ArgumentParser:
         nargs=2,
         metavar=("W", "H"),
         default=None,
-        help="image width and height (px) for a calibration that does not store them",
+        help="image width and height (px) for a calibration that does not store them "
+        "(default: the calibration's)",
     )
     p.add_argument(
         "--unit-m",
@@ -584,14 +606,33 @@ def build_parser() -> argparse.ArgumentParser:
         "jaxneedle reproduce --out results --quick",
     )
     p.add_argument("--out", metavar="DIR", default="results", help="output directory")
-    p.add_argument("--quick", action="store_true", help="fewer runs and frames")
     p.add_argument(
-        "--particles", type=_pos_int, default=None, metavar="N", help="particles per filter"
+        "--quick",
+        action="store_true",
+        help="the CI configuration: 2 models, one noise level, the moving needle only, 2000 "
+        "particles, fewer regrasp trials (the same trials and frames per cell)",
     )
     p.add_argument(
-        "--trials", type=_pos_int, default=None, metavar="K", help="seeded trials per cell"
+        "--particles",
+        type=_pos_int,
+        default=None,
+        metavar="N",
+        help="particles per filter (default: 5000; 2000 with --quick)",
     )
-    p.add_argument("--frames", type=_pos_int, default=None, metavar="T", help="frames per sequence")
+    p.add_argument(
+        "--trials",
+        type=_trials,
+        default=None,
+        metavar="K",
+        help="seeded trials per cell, at least 2 (default: 10)",
+    )
+    p.add_argument(
+        "--frames",
+        type=_pos_int,
+        default=None,
+        metavar="T",
+        help="frames per sequence, more than the 10 burn-in frames (default: 40)",
+    )
 
     p = add(
         "bench",

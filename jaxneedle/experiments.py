@@ -169,10 +169,16 @@ class ExperimentConfig:
                     f"models: expected preset names or {sorted(EXTRA_ROWS)}, got {row!r}"
                 )
         if self.num_trials < 2:
-            raise ValueError(f"num_trials: expected >= 2 (for a std), got {self.num_trials}")
-        if not 0 <= self.burn_in < self.num_frames:
             raise ValueError(
-                f"burn_in: expected 0 <= burn_in < num_frames={self.num_frames}, got {self.burn_in}"
+                f"num_trials: expected >= 2 (for a std) (CLI: --trials), got {self.num_trials}"
+            )
+        if self.burn_in < 0:
+            raise ValueError(f"burn_in: expected >= 0, got {self.burn_in}")
+        if self.num_frames <= self.burn_in:
+            raise ValueError(
+                f"num_frames: expected more than the burn_in={self.burn_in} frames left out "
+                f"of every error figure (CLI: --frames {self.burn_in + 1} or more), "
+                f"got {self.num_frames}"
             )
 
 

@@ -296,6 +296,35 @@ def test_help(command, capsys):
         assert f"jaxneedle {command}" in out.split("example")[-1]
 
 
+def test_help_states_the_real_defaults(capsys):
+    """No option shows '(default: None)'; the defaults stated in words are the library's."""
+    api = pytest.importorskip("jaxneedle.api")
+    from jaxneedle import experiments
+
+    texts = {}
+    for command in cli.COMMANDS:
+        with pytest.raises(SystemExit):
+            cli.main([command, "--help"])
+        texts[command] = " ".join(capsys.readouterr().out.split())
+        assert "(default: None)" not in texts[command], command
+    full, quick = experiments.FULL, experiments.QUICK
+    assert (
+        f"(default: {full.num_particles}; {quick.num_particles} with --quick)" in texts["reproduce"]
+    )
+    assert f"(default: {full.num_trials})" in texts["reproduce"]
+    assert quick.num_trials == full.num_trials and quick.num_frames == full.num_frames
+    assert f"the {full.burn_in} burn-in frames (default: {full.num_frames})" in texts["reproduce"]
+    stated = re.findall(r"\(default: the library's, (\S+) (\S+)\)", texts["track"])
+    assert [tuple(map(float, pair)) for pair in stated] == [
+        api.DEFAULT_MOTION_STD,
+        api.DEFAULT_INIT_STD,
+    ]
+    for option in ("--outliers", "--drop"):
+        assert re.search(
+            rf"{option} \S+ probability of an? \w+ keypoint \(default: 0.0\)", texts["simulate"]
+        )
+
+
 def test_commands_list_matches_the_parser():
     parser = cli.build_parser()
     sub = next(a for a in parser._actions if isinstance(a, type(parser._subparsers._actions[-1])))
@@ -429,6 +458,8 @@ def test_simulate_wiring(tmp_path, capsys, monkeypatch):
         "render": False,
         "detection_image": "segmentation",
         "include_init_pose": False,
+        "outlier_rate": 0.0,
+        "drop_rate": 0.0,
     }
     assert f"wrote {out_path} (3 frames, 2 cameras, 3 body slots)" in out
     np.testing.assert_array_equal(contract.load_sequence(out_path).tail, seq.tail)
@@ -623,6 +654,10 @@ def test_reproduce_size_options_reach_the_configuration(tmp_path, capsys, monkey
     with pytest.raises(SystemExit) as info:  # a usage error, as argparse reports them
         cli.main(["reproduce", "--out", str(tmp_path / "o"), "--particles", "0"])
     assert info.value.code == 2 and "--particles" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as info:
+        cli.main(["reproduce", "--out", str(tmp_path / "o"), "--trials", "1"])
+    assert info.value.code == 2
+    assert "--trials: expected an integer >= 2" in capsys.readouterr().err
 
 
 def test_track_warns_when_the_flags_say_the_track_is_lost(files, capsys, monkeypatch):

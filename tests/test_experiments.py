@@ -191,3 +191,12 @@ def test_plots_are_written_atomically(tmp_path, monkeypatch):
     with pytest.raises(OSError, match="disk full"):
         experiments._plots(cfg, cells, regrasp, broken)
     assert list(broken.iterdir()) == []
+
+
+def test_config_errors_name_the_cli_option():
+    with pytest.raises(
+        ValueError, match=r"^num_frames: .*burn_in=10 .*\(CLI: --frames 11 or more\), got 5$"
+    ):
+        dataclasses.replace(experiments.QUICK, num_frames=5)
+    with pytest.raises(ValueError, match=r"^num_trials: .*\(CLI: --trials\), got 1$"):
+        dataclasses.replace(experiments.QUICK, num_trials=1)
