@@ -8,7 +8,7 @@ wrong detection in the automatic start's 10-frame window: a body point at 1e9 px
   frame-0 ground truth, as the start is built now (Cauchy loss, candidates from the
   first ``initialise.START_FRAMES`` frames) and as it was before (least squares,
   candidates from the first frame alone; ``robust_scale=None, start_frames=1``);
-- the track (built the new way): mean position error over frames 10-39 for
+- the track (built the new way): mean position / rotation error over frames 10-39 for
   ``2pt+em`` and ``robust``, how many seeds keep it under 1 mm, and the share of those
   frames flagged ``STATUS_INCONSISTENT`` (the lowest over seeds: a lost track with few
   flags is a silent one).
@@ -108,7 +108,8 @@ def main(argv=None) -> int:
     print(
         "| fault | start now (mm / deg) | start before (mm / deg) | "
         + " | ".join(
-            f"{m}: frames {SKIP}+ error mm (seeds < 1 mm; least share flagged)" for m in MODELS
+            f"{m}: frames {SKIP}+ error mm / deg (seeds < 1 mm; least share flagged)"
+            for m in MODELS
         )
         + " |"
     )
@@ -130,7 +131,9 @@ def main(argv=None) -> int:
             least = min(r[f"{m}_flagged"] for r in sel)
             summary[fault][f"{m}_seeds_under_1mm"] = good
             summary[fault][f"{m}_least_flagged"] = least
-            cells.append(f"{med(f'{m}_mm'):.3g} ({good}/{len(sel)}; {least:.0%})")
+            cells.append(
+                f"{med(f'{m}_mm'):.3g} / {med(f'{m}_deg'):.3g} ({good}/{len(sel)}; {least:.0%})"
+            )
         print(f"| {fault} | " + " | ".join(cells) + " |")
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -47,6 +47,15 @@ DEFAULT_REINIT_AFTER = 3
 #: ``pixel_sigma`` half the real noise about a third of clean frames are flagged: the
 #: detections disagree with the noise model.
 GAUSSIAN_INCONSISTENCY_NATS = 3.0
+#: Tempered update of a frame flagged inconsistent (``FilterConfig.inconsistent_ess_floor``)
+#: for the same Gaussian models: the frame's likelihood is raised to the power that keeps
+#: half the prediction's ESS.  One wrong detection then moves the cloud a little instead
+#: of collapsing it onto the particles that fit the wrong point: in
+#: ``benchmarks/start_faults.py`` a body point 100 px off in frame 5 left ``2pt+em``
+#: 4.3 deg off (median over 8 seeds, frames 10-39), and one in frame 0 sent it to the
+#: look-alike pose (96 deg); tempered, 1.1 and 1.2 deg, the clean run's 1.0.  Frames
+#: within the threshold (every clean frame measured) get the full update.
+INCONSISTENT_ESS_FLOOR = 0.5
 DTYPE = jnp.float32
 
 
@@ -221,6 +230,7 @@ def make_options(
         ess_threshold=float(ess_threshold),
         reinit_after=reinit_after,
         inconsistency_nats=nats,
+        inconsistent_ess_floor=0.0 if model.robust else INCONSISTENT_ESS_FLOOR,
     )
     pos, rot = _pair("motion_std", motion_std, DEFAULT_MOTION_STD)
     sigma = _check_sigma(pixel_sigma, num_cameras)

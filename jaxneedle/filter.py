@@ -82,6 +82,16 @@ class FilterConfig:
     #: a lost track (or a detector fault) goes far above.  Only the point and body terms
     #: have a reference: models with an ellipse, pose or nccs term never flag.
     inconsistency_nats: float = 8.0
+    #: Tempered update of an inconsistent frame: on a frame flagged
+    #: ``STATUS_INCONSISTENT``, the likelihood is raised to the largest power beta <= 1
+    #: that keeps the ESS at least this fraction of the prediction's (adaptive tempering
+    #: as in SMC samplers; ``resampling.tempering_exponent``).  Under a Gaussian model
+    #: one wrong detection otherwise collapses the cloud onto the few particles that fit
+    #: it, and the motion noise (0.06 deg per frame by default) takes a hundred frames
+    #: to undo a few degrees.  The frame's ``log_evidence`` stays the untempered one.
+    #: 0 (the default here) disables it and keeps it out of the compiled step;
+    #: ``jaxneedle.api`` sets 0.5 for the Gaussian models (``INCONSISTENT_ESS_FLOOR``).
+    inconsistent_ess_floor: float = 0.0
     #: Re-initialise from the detections (``initialise.prior_from_frame``) after this many
     #: consecutive inconsistent frames; 0 (the default here) disables it and keeps it out
     #: of the compiled step.  ``jaxneedle.api`` turns it on (3) for outlier-robust models,
@@ -101,6 +111,10 @@ class FilterConfig:
         reinit = self.reinit_after
         if isinstance(reinit, bool) or not isinstance(reinit, int) or reinit < 0:
             raise ValueError(f"reinit_after: expected an integer >= 0, got {reinit!r}")
+        if not 0.0 <= float(self.inconsistent_ess_floor) <= 1.0:
+            raise ValueError(
+                f"inconsistent_ess_floor: expected in [0, 1], got {self.inconsistent_ess_floor}"
+            )
         if not 0.0 < float(self.reinit_fraction) <= 1.0:
             raise ValueError(f"reinit_fraction: expected in (0, 1], got {self.reinit_fraction}")
 
@@ -444,6 +458,16 @@ def _update(
     lost_frames, inconsistent = _consistency(
         state.lost_frames, log_z, num_obs, frame, scene, params, config
     )
+    if config.inconsistent_ess_floor > 0.0:  # the exponent is a constant to gradients
+        min_ess = config.inconsistent_ess_floor * resampling.ess(lw_prev)
+        beta = resampling.tempering_exponent(
+            lax.stop_gradient(lw_prev),
+            lax.stop_gradient(ll),
+            lax.stop_gradient(min_ess),
+            inconsistent & ~collapse,
+        )
+        tempered, _ = resampling.normalize(lw_prev + beta * ll)
+        lw = jnp.where(collapse, lw, tempered)
     return _Updated(
         positions=positions,
         quats=quats,

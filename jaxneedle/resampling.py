@@ -52,6 +52,45 @@ def ess(log_weights: Array) -> Array:
     return jnp.sum(w) ** 2 / jnp.sum(w * w)  # both sums >= 1: the largest weight is 1
 
 
+#: Bisection steps of ``tempering_exponent``, on log2 beta in [-64, 0]: beta to 0.07 %.
+TEMPER_STEPS = 16
+
+
+def tempering_exponent(log_prior: Array, log_lik: Array, min_ess: Array, active: Array) -> Array:
+    """The likelihood exponent beta in (0, 1] of a tempered update ``log_prior + beta *
+    log_lik`` (both (N,), unnormalised; NaN likelihoods count as -inf).
+
+    1 unless ``active`` and the full update leaves an ESS below ``min_ess``; then the
+    largest beta whose ESS is at least ``min_ess``, by bisection on log2 beta over
+    [-64, 0] (to a factor 2^(64 / 2^TEMPER_STEPS)), or 2^-64 if none is.  For equal
+    prior weights (the usual case: after resampling) the ESS falls monotonically as beta
+    grows, so this is the crossing; otherwise it is a beta that meets the floor.
+
+    The bisection is a ``while_loop`` that runs no step when none is needed, also under
+    ``vmap`` (there it runs while any batch member needs one).  Not reverse
+    differentiable: pass ``lax.stop_gradient`` arguments."""
+    log_lik = jnp.where(jnp.isnan(log_lik), -jnp.inf, log_lik)
+    zero = jnp.zeros((), log_prior.dtype)
+
+    def ess_at(log2_beta):
+        return ess(log_prior + jnp.exp2(log2_beta) * log_lik)
+
+    need = active & (ess_at(zero) < min_ess)
+
+    def cond(carry):
+        i, _, _ = carry
+        return need & (i < TEMPER_STEPS)
+
+    def body(carry):
+        i, lo, hi = carry
+        mid = 0.5 * (lo + hi)
+        ok = ess_at(mid) >= min_ess
+        return i + 1, jnp.where(ok, mid, lo), jnp.where(ok, hi, mid)
+
+    _, lo, _ = lax.while_loop(cond, body, (jnp.zeros((), jnp.int32), zero - 64.0, zero))
+    return jnp.where(need, jnp.exp2(lo), jnp.ones((), log_prior.dtype))
+
+
 def cdf(weights: Array) -> Array:
     """Cumulative sums of (N,) non-negative weights, divided by their total (a pairwise
     tree: see the module docstring)."""
