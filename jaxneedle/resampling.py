@@ -15,6 +15,7 @@ O(N) for a left-to-right sum).
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 from jax import Array, lax
 from jax.scipy.special import logsumexp
 
@@ -129,18 +130,28 @@ def _indices_from_uniforms(log_weights: Array, u: Array) -> Array:
     return jnp.clip(idx, 0, n - 1)
 
 
+#: The largest float32 below 1: ``(N - 1 + U) / N`` rounds to 1.0 when U is within half
+#: a float32 step of 1 (about 1e-4 of draws at N = 5000), and a uniform at 1.0 lies past
+#: the cdf, which would hand the last stratum to the LAST particle, whatever its weight
+#: (-inf included).  Below 1, it goes to the last particle of positive weight.
+_BELOW_ONE = float(np.nextafter(np.float32(1.0), np.float32(0.0)))
+
+
+def _strata(offsets: Array, n: int) -> Array:
+    """``(j + offset_j) / N`` for j = 0..N-1, kept below 1 (``_BELOW_ONE``)."""
+    return jnp.minimum((jnp.arange(n, dtype=jnp.float32) + offsets) / n, _BELOW_ONE)
+
+
 def stratified(key: Array, log_weights: Array) -> Array:
     """Stratified resampling (Kitagawa 1996): one uniform per stratum [i/N, (i+1)/N)."""
     n = log_weights.shape[0]
-    u = (jnp.arange(n, dtype=jnp.float32) + prng.uniform(key, (n,))) / n
-    return _indices_from_uniforms(log_weights, u)
+    return _indices_from_uniforms(log_weights, _strata(prng.uniform(key, (n,)), n))
 
 
 def systematic(key: Array, log_weights: Array) -> Array:
     """Systematic resampling: one shared uniform offset."""
     n = log_weights.shape[0]
-    u = (jnp.arange(n, dtype=jnp.float32) + prng.uniform(key, ())) / n
-    return _indices_from_uniforms(log_weights, u)
+    return _indices_from_uniforms(log_weights, _strata(prng.uniform(key, ()), n))
 
 
 RESAMPLERS = {"stratified": stratified, "systematic": systematic}

@@ -59,6 +59,34 @@ def test_resampling_edge_cases(name):
     assert len(np.unique(idx)) == n  # uniform weights: stratified/systematic keep all
 
 
+@pytest.mark.parametrize("name", ["stratified", "systematic"])
+def test_a_last_uniform_rounding_to_one_never_picks_a_zero_weight_particle(name):
+    """(N - 1 + U) / N rounds to 1.0 in float32 for about 6e-5 of keys at N = 2000: such
+    a uniform lay past the cdf and went to the last particle even with weight 0.  Keys
+    that do it are searched for, and the zero-weight last particle is never picked."""
+    n = 2000
+    keys = jax.random.split(jax.random.key(0), 200_000)
+    if name == "stratified":  # the last stratum's own uniform
+
+        def offset(k):
+            return jax.random.uniform(k, (n,))[-1]
+    else:  # the shared offset
+
+        def offset(k):
+            return jax.random.uniform(k, ())
+
+    u = np.asarray(jax.jit(jax.vmap(offset))(keys), np.float32)
+    hits = np.flatnonzero((np.float32(n - 1) + u) / np.float32(n) >= np.float32(1.0))
+    assert hits.size > 0  # such keys exist
+    lw = np.zeros(n, np.float32)
+    lw[-1] = -np.inf
+    resampler = jax.jit(resampling.get_resampler(name))
+    for k in hits[:3]:
+        idx = np.asarray(resampler(keys[k], jnp.asarray(lw)))
+        assert not np.any(idx == n - 1)
+        assert np.all(np.diff(idx) >= 0) and np.bincount(idx, minlength=n)[n - 2] >= 1
+
+
 def test_psd_cholesky_matches_numpy_and_handles_zero_axes():
     rng = np.random.default_rng(0)
     for _ in range(20):
