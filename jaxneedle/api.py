@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxneedle import contract, initialise, sharding
+from jaxneedle import contract, initialise, motion, sharding
 from jaxneedle import filter as pf
 from jaxneedle.contract import Sequence, TrackResult
 from jaxneedle.motion import default_motion_std
@@ -57,6 +57,8 @@ GAUSSIAN_INCONSISTENCY_NATS = 3.0
 #: within the threshold (every clean frame measured) get the full update.
 INCONSISTENT_ESS_FLOOR = 0.5
 DTYPE = jnp.float32
+#: The largest seed: ``jax.random.key`` keeps a seed's low 32 bits (without x64).
+MAX_SEED = 2**32 - 1
 
 
 # --------------------------------------------------------------------------- conversion
@@ -219,6 +221,8 @@ def make_options(
     model = presets.get_model(model)
     num_particles = _check_int("num_particles", num_particles, 1)
     seed = _check_int("seed", seed, 0)
+    if seed > MAX_SEED:  # jax.random.key keeps 32 bits: seed and seed + 2**32 would agree
+        raise ValueError(f"seed: expected an integer in [0, {MAX_SEED}], got {seed}")
     if reinit_after is None:
         reinit_after = DEFAULT_REINIT_AFTER if model.robust else 0
     reinit_after = _check_int("reinit_after", reinit_after, 0)
@@ -261,13 +265,20 @@ def _first_initialisable_frame(seq: Sequence) -> int:
 
 def _transport_back(prior: pf.Prior, actions: np.ndarray, upto: int) -> pf.Prior:
     """Move a prior from frame ``upto`` to before frame 0 by undoing actions[0..upto]
-    (``initialise.back_to_first_frame`` with "before frame 0" as its frame 0)."""
+    (``initialise.back_to_first_frame`` with "before frame 0" as its frame 0).
+
+    The covariances move too: a left rotation perturbation ``exp(d) R`` at frame
+    ``upto`` is ``exp(B d) B R`` before frame 0 (B the undoing rotation), so the rotation
+    block becomes ``B S B^T`` and its cross term with the position ``S_pr B^T``; the
+    replayed actions then rotate it back."""
     dtype = prior.means.dtype
-    rows = np.concatenate([np.zeros((1, 6)), np.asarray(actions[: upto + 1])])
-    means = initialise.back_to_first_frame(
-        prior.means, jnp.asarray(rows, dtype), jnp.asarray(upto + 1)
-    )
-    return prior._replace(means=means)
+    rows = jnp.asarray(np.concatenate([np.zeros((1, 6)), np.asarray(actions[: upto + 1])]), dtype)
+    means = initialise.back_to_first_frame(prior.means, rows, jnp.asarray(upto + 1))
+    _, rot_back = initialise.undo_actions(rows, jnp.asarray(upto + 1), dtype)
+    t = jnp.zeros((6, 6), dtype).at[:3, :3].set(jnp.eye(3, dtype=dtype)).at[3:, 3:].set(rot_back)
+    moved = jnp.einsum("ij,kjl->kil", t, prior.chol)  # T L: a square root of T S T^T
+    chol = jax.vmap(motion.psd_cholesky)(jnp.einsum("kij,klj->kil", moved, moved))
+    return prior._replace(means=means, chol=chol)
 
 
 _prior_from_frames_jit = jax.jit(initialise.prior_from_frames)
@@ -553,6 +564,11 @@ def track_batch(
         reinit_after,
     )
     chunk_size = _check_int("chunk_size", chunk_size, 1)
+    if opts.seed + len(seqs) - 1 > MAX_SEED:
+        raise ValueError(
+            f"seed: sequence b uses seed + b, expected seed <= {MAX_SEED - len(seqs) + 1} "
+            f"for {len(seqs)} sequences, got {opts.seed}"
+        )
     m = max(s.num_body for s in seqs)
     seqs = [_pad_body(s, m) for s in seqs]
     needs_images = opts.config.model.needs_images
@@ -928,10 +944,9 @@ def frame_log_likelihood(
     from jaxneedle.geometry import so3
 
     model = presets.get_model(model)
+    pose = jnp.asarray(pose)  # first: a list has no dtype of its own
+    pose = pose.astype(jnp.result_type(pose.dtype, jnp.float32))  # integers: float32
     if params is None:
-        params = default_obs_params(
-            scene.intrinsics.shape[0], pixel_sigma, dtype=jnp.result_type(pose)
-        )
-    pose = jnp.asarray(pose)
+        params = default_obs_params(scene.intrinsics.shape[0], pixel_sigma, dtype=pose.dtype)
     feats = presets.prepare(model, frame, scene, params)
     return presets.log_likelihood(model, pose[:3], so3.exp(pose[3:]), frame, feats, scene, params)

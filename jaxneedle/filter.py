@@ -88,7 +88,9 @@ class FilterConfig:
     #: as in SMC samplers; ``resampling.tempering_exponent``).  Under a Gaussian model
     #: one wrong detection otherwise collapses the cloud onto the few particles that fit
     #: it, and the motion noise (0.06 deg per frame by default) takes a hundred frames
-    #: to undo a few degrees.  The frame's ``log_evidence`` stays the untempered one.
+    #: to undo a few degrees.  The frame's ``log_evidence`` stays the untempered one, and
+    #: so do the weights of a frame whose re-seed is accepted (``reinit_after``): the
+    #: kept and the re-seeded particles are weighed on the same, untempered scale.
     #: 0 (the default here) disables it and keeps it out of the compiled step;
     #: ``jaxneedle.api`` sets 0.5 for the Gaussian models (``INCONSISTENT_ESS_FLOOR``).
     inconsistent_ess_floor: float = 0.0

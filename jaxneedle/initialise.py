@@ -46,17 +46,24 @@ ROBUST_SCALE = 5.0
 START_FRAMES = 3
 
 
-def back_to_first_frame(poses: Array, actions: Array, j: Array) -> Array:
-    """(n, 6) poses at frame ``j`` moved back to frame 0 by undoing the actions of frames
-    ``1..j`` (``actions``: (J, 6) rows of frames 0..J-1, row 0 unused; ``j`` < J may be
-    traced)."""
-    rot_back = jnp.eye(3, dtype=poses.dtype)
-    db = jnp.zeros(3, poses.dtype)
+def undo_actions(actions: Array, j: Array, dtype) -> tuple[Array, Array]:
+    """(position shift, rotation) that undo the actions of frames ``1..j``: a pose
+    ``(b_j, R_j)`` at frame ``j`` was ``(b_j - shift, rotation @ R_j)`` at frame 0
+    (``actions``: (J, 6) rows of frames 0..J-1, row 0 unused; ``j`` < J may be traced)."""
+    rot_back = jnp.eye(3, dtype=dtype)
+    db = jnp.zeros(3, dtype)
     for i in range(1, actions.shape[0]):
         use = i <= j  # R_j = E_j ... E_1 R_0  =>  R_0 = E_1^T ... E_j^T R_j
-        step = so3.exp(actions[i, 3:].astype(poses.dtype))
+        step = so3.exp(actions[i, 3:].astype(dtype))
         rot_back = jnp.where(use, rot_back @ step.T, rot_back)
-        db = jnp.where(use, db + actions[i, :3].astype(poses.dtype), db)
+        db = jnp.where(use, db + actions[i, :3].astype(dtype), db)
+    return db, rot_back
+
+
+def back_to_first_frame(poses: Array, actions: Array, j: Array) -> Array:
+    """(n, 6) poses at frame ``j`` moved back to frame 0 by undoing the actions of frames
+    ``1..j`` (``undo_actions``)."""
+    db, rot_back = undo_actions(actions, j, poses.dtype)
 
     def move(p):
         return jnp.concatenate([p[:3] - db, so3.log(rot_back @ so3.exp(p[3:]))])

@@ -425,9 +425,23 @@ def test_bad_options_rejected_before_tracing():
         ({"motion_std": (1.0,)}, "motion_std"),
         ({"resampling": "multinomialx"}, "resampling"),
         ({"ess_threshold": 2.0}, "ess_threshold"),
+        ({"seed": 2**32}, "seed"),  # jax.random.key keeps 32 bits: 2**32 would equal 0
+        ({"seed": 2**63}, "seed"),
     ]:
         with pytest.raises(ValueError, match=field):
             jn.track(sim.sequence, **kwargs)
+    with pytest.raises(ValueError, match=r"^seed: sequence b uses seed \+ b"):
+        jn.track_batch([sim.sequence] * 2, seed=api.MAX_SEED, num_particles=16)
+
+
+def test_frame_log_likelihood_takes_a_list_pose():
+    sim = simulate(scene="paper", num_frames=2, seed=0)
+    scene = api.scene_from_sequence(sim.sequence)
+    frame = api.frame_at(api.frames_from_sequence(sim.sequence), 1)
+    pose = [float(v) for v in sim.sequence.gt_pose[1]]
+    from_list = float(jn.frame_log_likelihood(pose, frame, scene))
+    from_array = float(jn.frame_log_likelihood(np.asarray(pose, np.float32), frame, scene))
+    assert np.isfinite(from_list) and from_list == from_array
 
 
 def test_empty_info_matches_step_structure():

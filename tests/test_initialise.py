@@ -163,3 +163,40 @@ def test_a_wrong_first_detection_is_tracked_or_flagged(seed):
             assert err < 1.0 and flagged == 0.0, (err, flagged)
         else:
             assert err < 1.5 or flagged >= 0.5, (err, flagged)
+
+
+def test_a_prior_moved_back_through_the_actions_keeps_its_covariance():
+    """api._transport_back (the automatic start at a frame t0 > 0): after the filter
+    replays the undone actions (noise-free here), the prior at t0 has its mean AND its
+    anisotropic rotation covariance (the means alone used to move: with 0.015 rad per
+    frame over 20 frames the 0.2 rad axis leaked into the next, covariance 0.012)."""
+    from jaxneedle import filter as pf
+    from jaxneedle import motion
+    from jaxneedle.geometry import so3
+
+    t0 = 20
+    actions = np.zeros((t0 + 1, 6))
+    actions[:, 3:] = [0.0, 0.0, 0.015]
+    mean = np.array([0.0, 0.0, 0.1, 0.3, -0.2, 0.5])
+    chol = np.diag([1e-3, 1e-3, 1e-3, 0.2, 0.01, 0.01])
+    prior = pf.Prior(
+        jnp.asarray(mean[None], jnp.float32), jnp.asarray(chol[None], jnp.float32), jnp.ones(1)
+    )
+    back = api._transport_back(prior, actions, t0)
+    assert np.allclose(np.triu(np.asarray(back.chol[0]), 1), 0.0)  # still lower triangular
+    pos, q = pf.sample_prior(jax.random.key(0), back, 5000)
+    zero = jnp.zeros(6)
+
+    def replay(p, qq):
+        for t in range(t0 + 1):
+            p, qq = motion.propagate(p, qq, jnp.asarray(actions[t], jnp.float32), zero, zero)
+        return p, qq
+
+    pos, q = jax.jit(jax.vmap(replay))(pos, q)
+    r_mean = np.asarray(so3.exp(jnp.asarray(mean[3:], jnp.float32)), np.float64)
+    r = np.asarray(jax.vmap(so3.matrix_from_quat)(q), np.float64)
+    d = np.asarray(jax.vmap(so3.log)(jnp.asarray(r @ r_mean.T)))  # left perturbations
+    np.testing.assert_allclose(d.std(axis=0), [0.2, 0.01, 0.01], rtol=0.05)
+    cov = np.cov(d.T)
+    assert abs(cov[0, 1]) < 5e-4 and abs(cov[0, 2]) < 5e-4, cov
+    np.testing.assert_allclose(np.asarray(pos).mean(axis=0), mean[:3], atol=1e-4)
