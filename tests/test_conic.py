@@ -302,6 +302,30 @@ def test_ellipse_parameters_agree_with_opencv_fit_ellipse(x64):
             assert angle_diff_mod_pi(got_a[k], want_a) < 1e-3
 
 
+@pytest.mark.parametrize("image_size", [(256, 256), (1920, 1080)])
+def test_ellipse_parameters_agree_with_opencv_fit_ellipse_float32(image_size):
+    """The library's float32 path: a normalised pixel conic's entries are about 1/f^2,
+    1e-6 at HD focal lengths, so its roundness test must be relative to them (an
+    absolute 10 eps once set the angle of most HD ellipses to 0)."""
+    rng = np.random.default_rng(16)
+    n = 200
+    K, R, ctr, r, _ = random_needles(rng, n, image_size=image_size)
+    px = np_needle_px(K, R, ctr, r, np.tile(np.linspace(0, 2 * PI, 60, endpoint=False), (n, 1)))
+    args = (jnp.asarray(x, jnp.float32) for x in (R, ctr, r, K))
+    e, ok = to_ellipse_batch(circle_conic_batch(*args))
+    assert bool(jnp.all(ok))
+    got_c, got_ax, got_a = (np.asarray(x, np.float64) for x in e)
+    meaningful = 0
+    for k in range(n):
+        want_c, want_ax, want_a = cv2_ellipse(px[k])
+        np.testing.assert_allclose(got_c[k], want_c, atol=0.05 + 1e-4 * image_size[0])
+        np.testing.assert_allclose(got_ax[k], want_ax, rtol=2e-3, atol=0.05)
+        if want_ax[1] < 0.99 * want_ax[0]:  # the angle is meaningful
+            meaningful += 1
+            assert angle_diff_mod_pi(got_a[k], want_a) < 5e-3, (k, got_a[k], want_a)
+    assert meaningful > n // 2
+
+
 def conic_with_unit_constant(center, axes, angle):
     """The conic scaled so that its constant term (value at the origin) is exactly 1."""
     C = np.asarray(to_conic_batch(conic.Ellipse(*map(jnp.asarray, (center, axes, angle)))))
@@ -475,6 +499,37 @@ def test_arc_distance_matches_brute_force():
         got32 = arc_distance_batch(*(jnp.asarray(a, jnp.float32) for a in (R, ctr, r, arc, K, px)))
     assert got32.dtype == jnp.float32
     np.testing.assert_allclose(np.asarray(got32), want, rtol=0, atol=0.01)
+
+
+def test_arc_distance_for_needles_seen_nearly_edge_on(x64):
+    """Needle planes within 3 deg of the line of sight (paper scene): the image arc folds
+    back on itself and a pixel beside the fold has minima in two basins.  The second
+    start is then the best coarse local minimum away from the first, not the first's
+    neighbour (which once left a pixel 0.06 px from the arc scored 1.1 px, for these
+    seeds).  Never below the brute force (to its resolution); within 0.25 px (0.18 px
+    at worst here, 0.2 % of the pixels above 0.01 px)."""
+    rng = np.random.default_rng(11)
+    K = np.array([[221.7, 0, 127.5], [0, 221.7, 127.5], [0, 0, 1]])
+    r, arc = 5.4e-3, PI
+    phis = np.linspace(0, arc, 40001)
+    errors = []
+    while len(errors) < 100:
+        q = rng.normal(size=4)
+        R = np.asarray(so3.matrix_from_quat(jnp.asarray(q / np.linalg.norm(q))))
+        t = np.array([rng.uniform(-0.01, 0.01), rng.uniform(-0.01, 0.01), rng.uniform(0.04, 0.07)])
+        if abs(R[:, 2] @ t / np.linalg.norm(t)) > 0.05:
+            continue
+        P = (r * np.cos(phis))[:, None] * R[:, 0] + (r * np.sin(phis))[:, None] * R[:, 1] + t
+        uv = P @ K.T
+        uv = uv[:, :2] / uv[:, 2:]
+        pts = uv[rng.integers(0, len(uv), 30)] + rng.normal(size=(30, 2)) * 2.0
+        got = np.asarray(conic.arc_distance_px(*map(jnp.asarray, (R, t, r, arc, K, pts))))
+        want = np.sqrt(((uv[None] - pts[:, None]) ** 2).sum(-1)).min(1)
+        errors.append(got - want)
+    errors = np.concatenate(errors)
+    assert errors.min() > -1e-3  # the brute force's own resolution (40001 samples)
+    assert errors.max() < 0.25, errors.max()
+    assert np.mean(errors > 0.01) < 0.01
 
 
 def test_arc_distance_is_large_on_the_unseen_part_of_the_ellipse(x64):

@@ -201,6 +201,32 @@ def test_log_relative_jacobian_equals_that_of_log_of_the_product(x64):
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-9, rtol=1e-9)
 
 
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_log_relative_jacobian_at_90_degree_ties(dtype):
+    """A 90 deg rotation about an axis ties two Shepperd candidates (and |y| = |x| in the
+    angle's arctan2): the Jacobian of log(exp(w)) must still be the identity (float32:
+    the polynomial arctan2, whose min / max once dropped a derivative there)."""
+    for axis in range(3):
+        for angle in (PI / 2, -PI / 2):
+            w = np.zeros(3)
+            w[axis] = angle
+            jac = jax.jacfwd(lambda v: so3.log_relative(so3.exp(v), jnp.eye(3, dtype=dtype)))(
+                jnp.asarray(w, dtype)
+            )
+            np.testing.assert_allclose(np.asarray(jac), np.eye(3), atol=1e-5)
+
+
+def test_fast_arctan2_gradient_at_ties_matches_jnp():
+    from jaxneedle.geometry import fastmath
+
+    grad = jax.jit(jax.grad(fastmath.arctan2, argnums=(0, 1)))
+    want = jax.grad(jnp.arctan2, argnums=(0, 1))
+    for y, x in [(1.0, 1.0), (-1.0, 1.0), (3.0, -3.0), (-2.0, -2.0), (1.0, 2.0), (2.0, 1.0)]:
+        got = grad(jnp.float32(y), jnp.float32(x))
+        ref = want(jnp.float32(y), jnp.float32(x))
+        np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=1e-6, atol=1e-7)
+
+
 def test_log_at_pi_returns_a_valid_angle_pi_vector(x64):
     """At exactly pi, log may return w or -w; both must reproduce the rotation."""
     rng = np.random.default_rng(4)

@@ -179,7 +179,8 @@ def ellipse_from_entries(entries: dict) -> tuple[tuple, Array]:
     major = jnp.sqrt(-f0_safe / lam_small_safe)
     minor = jnp.sqrt(-f0_safe / lam_big_safe)
     # Robust major-axis angle (a + c > 0 after normalisation): atan2(-2b, c - a) / 2.
-    is_round = (jnp.abs(b) + jnp.abs(cc - a)) <= 10 * eps
+    # relative: a pixel conic's entries are ~1/f^2 after normalisation (1e-6 at f = 1000)
+    is_round = (jnp.abs(b) + jnp.abs(cc - a)) <= 10 * eps * (jnp.abs(a) + jnp.abs(cc))
     num = jnp.where(is_round, 0.0, -2.0 * b)
     den = jnp.where(is_round, 1.0, cc - a)
     theta = 0.5 * fastmath.arctan2(num, den)
@@ -263,13 +264,17 @@ def arc_distance_px(
     """Distance (px) from a pixel to the projected needle ARC (not the whole ellipse).
 
     A coarse search over ``num_coarse`` projected arc samples picks the start angle,
-    then safeguarded steps on the arc angle, clamped to ``[0, arc]``, refine it from the
-    two closest samples: each step keeps the best of (no move, Gauss-Newton, Newton,
-    half a Newton step) so the distance never grows (plain Gauss-Newton overshoots and
-    oscillates beside the tight ends of thin ellipses; Newton overshoots on long,
-    nearly straight arcs).  Within ~1e-3 px of a dense brute-force search.  Works
-    edge-on too (no back-projection to the plane).  A detection beside the unseen part
-    of the ellipse is far from the arc and is not rewarded.
+    then safeguarded steps on the arc angle, clamped to ``[0, arc]``, refine it from two
+    starts (the closest sample, and the closest coarse local minimum away from it):
+    each step keeps the best of (no move, Gauss-Newton, Newton, half a Newton step) so
+    the distance never grows (plain Gauss-Newton overshoots and oscillates beside the
+    tight ends of thin ellipses; Newton overshoots on long, nearly straight arcs).
+    Within ~1e-3 px of a dense brute-force search, and edge-on too (no back-projection
+    to the plane): for needle planes within 3 deg of the line
+    of sight, where the image arc folds back on itself, 0.2 % of pixels near the arc
+    are off by more than 0.01 px, at worst 0.18 px (``tests/test_conic.py``; a larger
+    ``num_coarse`` closes that: 0.001 px at 13).  A detection beside the unseen part of
+    the ellipse is far from the arc and is not rewarded.
 
     Args:
       px: (2,) pixel, or (K, 2) pixels sharing the projection work.
@@ -409,16 +414,27 @@ def _arc_search(
     def one_pixel(_, px):
         pu, pv = px[0], px[1]
         d2 = [(pu - su) ** 2 + (pv - sv) ** 2 for su, sv in samples]
-        # Two starts, the two closest coarse samples: a point beside a tight bend of the
-        # image arc can have two nearly equal local minima (or one at an end).
+        # Two starts: the closest coarse sample, and the closest local minimum of the
+        # coarse distances not next to it (another basin: a point beside a tight bend
+        # of the image arc, as for a needle seen nearly edge-on, whose image folds back
+        # on itself, has two); without one, the second closest sample (the basin's
+        # other side).
         best, first = d2[0], jnp.zeros((), jnp.int32)
         for s in range(1, num_coarse):
             better = d2[s] < best
             best, first = jnp.where(better, d2[s], best), jnp.where(better, s, first)
         best2, second = jnp.full_like(best, jnp.inf), jnp.zeros((), jnp.int32)
+        near2, near = jnp.full_like(best, jnp.inf), jnp.zeros((), jnp.int32)
         for s in range(num_coarse):
-            better = (s != first) & (d2[s] < best2)
+            local_min = (s == 0 or d2[s] <= d2[s - 1]) & (
+                s == num_coarse - 1 or d2[s] <= d2[min(s + 1, num_coarse - 1)]
+            )
+            better = (jnp.abs(s - first) > 1) & local_min & (d2[s] < best2)
             best2, second = jnp.where(better, d2[s], best2), jnp.where(better, s, second)
+            closer = (s != first) & (d2[s] < near2)
+            near2, near = jnp.where(closer, d2[s], near2), jnp.where(closer, s, near)
+        other = jnp.isfinite(best2)
+        best2, second = jnp.where(other, best2, near2), jnp.where(other, second, near)
 
         def refine(_, carry):
             (_, phi_a), (_, phi_b) = carry

@@ -90,7 +90,9 @@ def arccos(c: Array) -> Array:
 
 
 def atan_over(t: Array) -> Array:
-    """``arctan(t) / t`` for float32 t >= 0 (1 at t = 0), Cephes atanf."""
+    """``arctan(t) / t`` for float32 t in [0, 1] (1 at t = 0), Cephes atanf's reductions
+    below tan(3 pi / 8); every caller reduces its argument to [0, 1] (beyond about 2.4,
+    the third reduction it lacks, the error grows: 2e-3 at t = 10)."""
     mid = t > _TAN_PI_8
     x = jnp.where(mid, (t - 1.0) / (t + 1.0), t)
     z = x * x
@@ -106,10 +108,11 @@ def arctan2(y: Array, x: Array) -> Array:
     if jnp.result_type(y, x) != jnp.float32:
         return jnp.arctan2(y, x)
     ax, ay = jnp.abs(x), jnp.abs(y)
-    big = jnp.maximum(ax, ay)
-    t = jnp.where(big > 0.0, jnp.minimum(ax, ay) / jnp.where(big > 0.0, big, 1.0), 0.0)
+    swap = ay > ax  # selects, not min / max: both coordinates keep their derivative at |y| = |x|
+    num, den = jnp.where(swap, ax, ay), jnp.where(swap, ay, ax)
+    t = jnp.where(den > 0.0, num / jnp.where(den > 0.0, den, 1.0), 0.0)
     a = t * atan_over(t)  # in [0, pi / 4]
-    a = jnp.where(ay > ax, 0.5 * jnp.pi - a, a)
+    a = jnp.where(swap, 0.5 * jnp.pi - a, a)
     a = jnp.where(x < 0.0, jnp.pi - a, a)
     return jnp.where(y < 0.0, -a, a)
 

@@ -148,13 +148,16 @@ def log_relative(rotation: Array, reference: Array) -> Array:
     k0 = (c0 >= c1) & (c0 >= c2) & (c0 >= c3)
     k1 = ~k0 & (c1 >= c2) & (c1 >= c3)
     k2 = ~k0 & ~k1 & (c2 >= c3)
-    c_max = jnp.maximum(jnp.maximum(c0, c1), jnp.maximum(c2, c3))
-    s = 2.0 * jnp.sqrt(jnp.maximum(c_max, _eps(t)))
-    d21, d02, d10 = m[2][1] - m[1][2], m[0][2] - m[2][0], m[1][0] - m[0][1]
-    s01, s02, s12 = m[0][1] + m[1][0], m[0][2] + m[2][0], m[1][2] + m[2][1]
 
     def pick(a0, a1, a2, a3):
         return jnp.where(k0, a0, jnp.where(k1, a1, jnp.where(k2, a2, a3)))
+
+    # the branch's own candidate (the largest), not a max: at a tie (a 90 deg rotation)
+    # max's derivative would mix two branches' and break the branch's own derivative
+    c_max = pick(c0, c1, c2, c3)
+    s = 2.0 * jnp.sqrt(jnp.maximum(c_max, _eps(t)))
+    d21, d02, d10 = m[2][1] - m[1][2], m[0][2] - m[2][0], m[1][0] - m[0][1]
+    s01, s02, s12 = m[0][1] + m[1][0], m[0][2] + m[2][0], m[1][2] + m[2][1]
 
     quarter = 0.25 * s * s  # the branch's own component, times s
     q = [pick(quarter, d21, d02, d10), pick(d21, quarter, s01, s02),
