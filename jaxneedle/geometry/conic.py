@@ -270,11 +270,11 @@ def arc_distance_px(
     the distance never grows (plain Gauss-Newton overshoots and oscillates beside the
     tight ends of thin ellipses; Newton overshoots on long, nearly straight arcs).
     Within ~1e-3 px of a dense brute-force search, and edge-on too (no back-projection
-    to the plane): for needle planes within 3 deg of the line
-    of sight, where the image arc folds back on itself, 0.2 % of pixels near the arc
-    are off by more than 0.01 px, at worst 0.18 px (``tests/test_conic.py``; a larger
-    ``num_coarse`` closes that: 0.001 px at 13).  A detection beside the unseen part of
-    the ellipse is far from the arc and is not rewarded.
+    to the plane): for needle planes within 3 deg of the line of sight, where the image
+    arc folds back on itself, 0.2 % of pixels near the arc are off by more than 0.01 px,
+    at worst 0.18 px (``tests/test_conic.py``; a larger ``num_coarse`` closes that:
+    0.001 px at 13).  A detection beside the unseen part of the ellipse is far from the
+    arc and is not rewarded.
 
     Args:
       px: (2,) pixel, or (K, 2) pixels sharing the projection work.
