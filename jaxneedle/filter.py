@@ -460,16 +460,17 @@ def _update(
     lost_frames, inconsistent = _consistency(
         state.lost_frames, log_z, num_obs, frame, scene, params, config
     )
-    if config.inconsistent_ess_floor > 0.0:  # the exponent is a constant to gradients
-        min_ess = config.inconsistent_ess_floor * resampling.ess(lw_prev)
-        beta = resampling.tempering_exponent(
-            lax.stop_gradient(lw_prev),
-            lax.stop_gradient(ll),
-            lax.stop_gradient(min_ess),
-            inconsistent & ~collapse,
-        )
-        tempered, _ = resampling.normalize(lw_prev + beta * ll)
-        lw = jnp.where(collapse, lw, tempered)
+    if config.inconsistent_ess_floor > 0.0:
+        temper = inconsistent & ~collapse
+
+        def tempered():  # the exponent is a constant to gradients
+            min_ess = config.inconsistent_ess_floor * resampling.ess(lw_prev)
+            beta = resampling.tempering_exponent(*lax.stop_gradient((lw_prev, ll, min_ess)), temper)
+            return resampling.normalize(lw_prev + beta * ll)[0]
+
+        # A cond, so a consistent frame (every clean one) does none of this work; under
+        # vmap it is a select, and ``temper`` keeps the bisection to the members needing it.
+        lw = lax.cond(temper, tempered, lambda: lw)
     return _Updated(
         positions=positions,
         quats=quats,
