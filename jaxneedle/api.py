@@ -56,6 +56,8 @@ GAUSSIAN_INCONSISTENCY_NATS = 3.0
 #: look-alike pose (96 deg); tempered, 1.1 and 1.2 deg, the clean run's 1.0.  Frames
 #: within the threshold (every clean frame measured) get the full update.
 INCONSISTENT_ESS_FLOOR = 0.5
+#: Annealed update of a sharp frame (``FilterConfig.anneal_below``), for every model.
+ANNEAL_BELOW = 0.01
 DTYPE = jnp.float32
 #: The largest seed: ``jax.random.key`` keeps a seed's low 32 bits (without x64).
 MAX_SEED = 2**32 - 1
@@ -235,6 +237,7 @@ def make_options(
         reinit_after=reinit_after,
         inconsistency_nats=nats,
         inconsistent_ess_floor=0.0 if model.robust else INCONSISTENT_ESS_FLOOR,
+        anneal_below=ANNEAL_BELOW,
     )
     pos, rot = _pair("motion_std", motion_std, DEFAULT_MOTION_STD)
     sigma = _check_sigma(pixel_sigma, num_cameras)

@@ -38,6 +38,9 @@ STATUS_REINITIALISED = 32  #: the cloud was re-seeded from the detections
 #: The frame's log-evidence is far below what the noise model predicts (see
 #: ``evidence_deficit``): the detections disagree with the predicted needle.
 STATUS_INCONSISTENT = 64
+#: The frame's likelihood was applied in stages (``FilterConfig.anneal_below``): the
+#: prediction was far broader than the detections (typically a broad prior at the start).
+STATUS_ANNEALED = 128
 
 #: Each status bit's name in reports (``status_counts``, the CLI's ``track`` summary).
 STATUS_NAMES: dict[int, str] = {
@@ -48,6 +51,7 @@ STATUS_NAMES: dict[int, str] = {
     STATUS_LOW_ESS: "low_ess",
     STATUS_REINITIALISED: "reinitialised",
     STATUS_INCONSISTENT: "inconsistent",
+    STATUS_ANNEALED: "annealed",
 }
 
 
@@ -94,6 +98,22 @@ class FilterConfig:
     #: 0 (the default here) disables it and keeps it out of the compiled step;
     #: ``jaxneedle.api`` sets 0.5 for the Gaussian models (``INCONSISTENT_ESS_FLOOR``).
     inconsistent_ess_floor: float = 0.0
+    #: Annealed update of a sharp frame (resample-move tempering, as in SMC samplers:
+    #: Neal 2001, Del Moral et al. 2006): when a consistent frame's one-shot update would
+    #: leave an ESS below this fraction of N, the frame's likelihood is
+    #: applied in up to ``anneal_stages`` powers summing to 1, each the largest keeping
+    #: half of N (``resampling.tempering_exponent``), with a resampling and the
+    #: regularisation jitter (``jitter_scale``, 0.5 if that is 0) between them.  A broad
+    #: prior (a few mm and degrees around a given ``init_pose``) otherwise meets the
+    #: first frame with a handful of particles inside its likelihood, and the motion
+    #: noise takes many frames to spread them again.  The whole likelihood is used (the
+    #: last stage takes what is left); ``log_evidence`` is the one-shot estimate; the
+    #: frame carries ``STATUS_ANNEALED``.  0 (the default here) disables it and keeps it
+    #: out of the compiled step, and so does ``ess_threshold`` 0 (no resampling);
+    #: ``jaxneedle.api`` sets ``ANNEAL_BELOW`` (0.01).
+    anneal_below: float = 0.0
+    #: The most stages of an annealed update (the last takes the remaining exponent).
+    anneal_stages: int = 8
     #: Re-initialise from the detections (``initialise.prior_from_frame``) after this many
     #: consecutive inconsistent frames; 0 (the default here) disables it and keeps it out
     #: of the compiled step.  ``jaxneedle.api`` turns it on (3) for outlier-robust models,
@@ -117,6 +137,11 @@ class FilterConfig:
             raise ValueError(
                 f"inconsistent_ess_floor: expected in [0, 1], got {self.inconsistent_ess_floor}"
             )
+        if not 0.0 <= float(self.anneal_below) <= 1.0:
+            raise ValueError(f"anneal_below: expected in [0, 1], got {self.anneal_below}")
+        stages = self.anneal_stages
+        if isinstance(stages, bool) or not isinstance(stages, int) or stages < 1:
+            raise ValueError(f"anneal_stages: expected an integer >= 1, got {stages!r}")
         if not 0.0 < float(self.reinit_fraction) <= 1.0:
             raise ValueError(f"reinit_fraction: expected in (0, 1], got {self.reinit_fraction}")
 
@@ -425,12 +450,16 @@ class _Updated(NamedTuple):
     log_weight: Array  # normalised, after the update (the prediction's on a collapse)
     joint_log_weight: Array  # log w_prev + log p(o | x), unnormalised
     prev_log_weight: Array
+    log_likelihood: Array  # (N,) log p(o | x), sanitised
+    ess: Array  # () of log_weight
+    ess_full: Array  # () of the one-shot update (before any tempering)
     log_evidence: Array  # 0 on a collapse
     collapse: Array
     num_obs: Array
     lost_frames: Array
     inconsistent: Array
     reinit: Array
+    annealed: Array
     key: Array  # the next state's key
     k_resample: Array
 
@@ -460,32 +489,137 @@ def _update(
     lost_frames, inconsistent = _consistency(
         state.lost_frames, log_z, num_obs, frame, scene, params, config
     )
+    ess_full = resampling.ess(lw)
+    ess = ess_full
     if config.inconsistent_ess_floor > 0.0:
         temper = inconsistent & ~collapse
 
         def tempered():  # the exponent is a constant to gradients
             min_ess = config.inconsistent_ess_floor * resampling.ess(lw_prev)
             beta = resampling.tempering_exponent(*lax.stop_gradient((lw_prev, ll, min_ess)), temper)
-            return resampling.normalize(lw_prev + beta * ll)[0]
+            lw_t = resampling.normalize(lw_prev + beta * ll)[0]
+            return lw_t, resampling.ess(lw_t)
 
         # A cond, so a consistent frame (every clean one) does none of this work; under
         # vmap it is a select, and ``temper`` keeps the bisection to the members needing it.
-        lw = lax.cond(temper, tempered, lambda: lw)
+        lw, ess = lax.cond(temper, tempered, lambda: (lw, ess_full))
     return _Updated(
         positions=positions,
         quats=quats,
         log_weight=lw,
         joint_log_weight=joint,
         prev_log_weight=lw_prev,
+        log_likelihood=ll,
+        ess=ess,
+        ess_full=ess_full,
         log_evidence=jnp.where(collapse, 0.0, log_z),
         collapse=collapse,
         num_obs=num_obs,
         lost_frames=lost_frames,
         inconsistent=inconsistent,
         reinit=jnp.zeros((), bool),
+        annealed=jnp.zeros((), bool),
         key=key,
         k_resample=k_resample,
     )
+
+
+#: The ESS each stage of an annealed update keeps, as a fraction of N.
+ANNEAL_STAGE_ESS = 0.5
+
+
+def _anneals(config: FilterConfig) -> bool:
+    """Whether the step includes the annealed update: it resamples, so a filter told never
+    to resample (``ess_threshold`` 0) does not anneal either."""
+    return config.anneal_below > 0.0 and config.ess_threshold > 0.0
+
+
+def _needs_anneal(u: _Updated, config: FilterConfig) -> Array:
+    """A frame whose one-shot update leaves too few effective particles."""
+    sharp = u.ess_full < config.anneal_below * config.num_particles
+    return sharp & ~u.collapse & (u.num_obs > 0)
+
+
+def _apply_anneal(
+    u: _Updated, frame: Frame, scene: Scene, params: FilterParams, config: FilterConfig
+) -> _Updated:
+    """The annealed update (``FilterConfig.anneal_below``): from the prediction, stage by
+    stage, reweight by ``delta * log p(o | x)``; until the exponents reach 1, resample,
+    jitter by N(0, h^2 Sigma) (Sigma the weighted cloud's covariance) and recompute the
+    likelihood.  A ``fori_loop`` of ``cond`` s: reverse differentiable, and stages after
+    the last needed one do nothing.
+
+    A frame flagged inconsistent by its one-shot evidence may be inconsistent only with a
+    broad prediction (few particles near the detections, none wrong): the annealed cloud
+    then explains it, its posterior mean log-likelihood within ``inconsistency_nats`` per
+    observation of the reference, and the annealed update is kept with the flag cleared.
+    Otherwise (a wrong detection that no pose explains) the frame keeps its tempered
+    update and its flag."""
+    n = config.num_particles
+    dtype = u.log_weight.dtype
+    resampler = resampling.get_resampler(config.resampling)
+    bandwidth = kernel_bandwidth(n, config.jitter_scale if config.jitter_scale > 0.0 else 0.5)
+    uniform = jnp.full((n,), -jnp.log(n), dtype)
+    min_ess = jnp.asarray(ANNEAL_STAGE_ESS * n, dtype)
+    zeros6 = jnp.zeros((6,), dtype)
+    key = jax.random.fold_in(u.k_resample, 2)
+    last_stage = config.anneal_stages - 1
+
+    def move(s, pos, quat, lw):
+        k_idx, k_jit = jax.random.split(jax.random.fold_in(key, s))
+        cov = estimate_lib.weighted_estimate(pos, quat, lw).pose_cov
+        idx = resampler(k_idx, lw)
+        new_lw = uniform
+        if config.stop_gradient_resampling:
+            picked = lw[idx]
+            new_lw = new_lw + picked - lax.stop_gradient(picked)
+        pos, quat = motion.sample_motion(
+            k_jit, pos[idx], quat[idx], zeros6, zeros6, jitter_covariance(cov, bandwidth)
+        )
+        ll, _ = particle_log_likelihoods(pos, quat, frame, scene, params.obs, config.model)
+        return pos, quat, new_lw, resampling.sanitize(ll)
+
+    def stage(s, carry):
+        def active(c):
+            pos, quat, lw, ll, beta = c
+            rest = 1.0 - beta
+            b = resampling.tempering_exponent(
+                *lax.stop_gradient((lw, rest * ll, min_ess)), s < last_stage
+            )
+            done = b >= 1.0
+            lw = resampling.normalize(lw + b * rest * ll)[0]
+            beta = jnp.where(done, jnp.ones((), dtype), beta + b * rest)
+            pos, quat, lw, ll = lax.cond(
+                done, lambda: (pos, quat, lw, ll), lambda: move(s, pos, quat, lw)
+            )
+            return pos, quat, lw, ll, beta
+
+        return lax.cond(carry[-1] < 1.0, active, lambda c: c, carry)
+
+    start = (u.positions, u.quats, u.prev_log_weight, u.log_likelihood, jnp.zeros((), dtype))
+    pos, quat, lw, ll, _ = lax.fori_loop(0, config.anneal_stages, stage, start)
+    new = u._replace(
+        positions=pos,
+        quats=quat,
+        log_weight=lw,
+        joint_log_weight=lw,
+        prev_log_weight=uniform,
+        log_likelihood=ll,
+        ess=resampling.ess(lw),
+        inconsistent=jnp.zeros((), bool),
+        lost_frames=jnp.zeros((), jnp.int32),
+        annealed=jnp.ones((), bool),
+    )
+    if not has_reference(config.model):
+        return new  # such models never flag a frame
+    reference = reference_log_likelihood(frame, scene, params.obs, config.model)
+    w = resampling.relative_weights(lw)
+    post_ll = jnp.sum(jnp.where(w > 0.0, w * ll, 0.0)) / jnp.sum(w)
+    explained = evidence_deficit(lax.stop_gradient(post_ll), reference, u.num_obs) <= (
+        config.inconsistency_nats
+    )
+    keep = ~u.inconsistent | explained
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(keep, a, b), new, u)
 
 
 def _needs_reseed(u: _Updated, config: FilterConfig) -> Array:
@@ -513,6 +647,7 @@ def _apply_reseed(
         positions=positions,
         quats=quats,
         log_weight=lw,
+        ess=resampling.ess(lw),
         lost_frames=jnp.where(accept, 0, u.lost_frames),
         reinit=accept,
     )
@@ -523,7 +658,7 @@ def _finish(u: _Updated, config: FilterConfig) -> tuple[FilterState, StepInfo]:
     n = config.num_particles
     positions, quats, lw = u.positions, u.quats, u.log_weight
     est = estimate_lib.weighted_estimate(positions, quats, lw)
-    ess = resampling.ess(lw)
+    ess = u.ess
     do_resample = ess < config.ess_threshold * n
     resampler = resampling.get_resampler(config.resampling)
     no_jitter = jnp.zeros((6, 6), positions.dtype)
@@ -551,6 +686,7 @@ def _finish(u: _Updated, config: FilterConfig) -> tuple[FilterState, StepInfo]:
         | jnp.where(ess < 0.01 * n, STATUS_LOW_ESS, 0)
         | jnp.where(u.reinit, STATUS_REINITIALISED, 0)
         | jnp.where(u.inconsistent, STATUS_INCONSISTENT, 0)
+        | jnp.where(u.annealed, STATUS_ANNEALED, 0)
     ).astype(jnp.int32)
     info = StepInfo(
         pose=est.pose,
@@ -572,6 +708,13 @@ def step(
     """One frame of Algorithm 1: predict, update, (re-initialise if the track is lost),
     estimate, resample if needed."""
     u = _update(state, frame, scene, params, config)
+    if _anneals(config):
+        u = lax.cond(
+            _needs_anneal(u, config),
+            lambda u_: _apply_anneal(u_, frame, scene, params, config),
+            lambda u_: u_,
+            u,
+        )
     if config.reinit_after > 0:
         u = lax.cond(
             _needs_reseed(u, config),
@@ -604,12 +747,23 @@ def step_batch(
 ) -> tuple[FilterState, StepInfo]:
     """``step`` for B sequences at once (leading batch axis on states, frames, scenes).
 
-    ``vmap(step)`` would turn the re-initialisation ``cond`` into a select and run the
-    expensive re-seeding on every frame of every sequence; here it runs (for all B,
-    kept only where needed) only on frames where at least one sequence needs it.
+    ``vmap(step)`` would turn the annealing and re-initialisation ``cond`` s into selects
+    and run the expensive annealed update and re-seeding on every frame of every
+    sequence; here each runs (for all B, kept only where needed) only on frames where at
+    least one sequence needs it.
     Same values as ``vmap(step)``.
     """
     u = jax.vmap(lambda st, fr, sc: _update(st, fr, sc, params, config))(states, frames, scenes)
+    if _anneals(config):
+        need_anneal = jax.vmap(lambda v: _needs_anneal(v, config))(u)
+
+        def anneal_where_needed(u_):
+            new = jax.vmap(lambda a, f, c: _apply_anneal(a, f, c, params, config))(
+                u_, frames, scenes
+            )
+            return _where_batch(need_anneal, new, u_)
+
+        u = lax.cond(jnp.any(need_anneal), anneal_where_needed, lambda u_: u_, u)
     if config.reinit_after > 0:
         need = _needs_reseed(u, config)
 

@@ -689,6 +689,7 @@ def test_track_warns_when_the_flags_say_the_track_is_lost(files, capsys, monkeyp
         "low_ess": 2,
         "reinitialised": 0,
         "inconsistent": 2,
+        "annealed": 0,
     }
     lines = err.splitlines()
     assert len(lines) == 3, err
