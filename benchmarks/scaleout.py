@@ -35,6 +35,7 @@ _WORKER = textwrap.dedent(
     import json, sys, time
     import jax, numpy as np
     from jaxneedle import api
+    from jaxneedle.bench import BENCH_INIT_STD
     from jaxneedle.simulator import simulate
 
     cfg = json.loads(sys.argv[1])
@@ -47,7 +48,7 @@ _WORKER = textwrap.dedent(
     ]
     kwargs = dict(model=cfg["model"], num_particles=cfg["particles"], seed=0,
                   chunk_size=cfg["chunk_size"], reinit_after=cfg["reinit_after"],
-                  devices=devices)
+                  init_std=BENCH_INIT_STD, devices=devices)
     t0 = time.perf_counter()
     api.track_batch(seqs, **kwargs)           # compile + first run
     first = time.perf_counter() - t0

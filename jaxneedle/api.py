@@ -56,7 +56,14 @@ GAUSSIAN_INCONSISTENCY_NATS = 3.0
 #: look-alike pose (96 deg); tempered, 1.1 and 1.2 deg, the clean run's 1.0.  Frames
 #: within the threshold (every clean frame measured) get the full update.
 INCONSISTENT_ESS_FLOOR = 0.5
-#: Annealed update of a sharp frame (``FilterConfig.anneal_below``), for every model.
+#: Annealed update of a sharp frame (``FilterConfig.anneal_below``), for every model: a
+#: frame whose one-shot update would keep fewer than 1 % of N effective particles gets
+#: its likelihood in stages, with resampling and jitter between them.  In practice the
+#: first frame after a prior around a given ``init_pose``: in
+#: ``benchmarks/broad_prior.py`` (8 seeds, N = 5000, frames 10-39) a 3 mm / 0.15 rad
+#: prior left ``2pt+em`` 3.9 deg off (median; worst seed 7.1), annealed 0.8 (1.5), as
+#: from the automatic start.  There the automatic start never annealed, and a start
+#: from a prior annealed its first frame (in one run of 32 also one more frame).
 ANNEAL_BELOW = 0.01
 DTYPE = jnp.float32
 #: The largest seed: ``jax.random.key`` keeps a seed's low 32 bits (without x64).
@@ -388,7 +395,8 @@ def track(
       pixel_sigma: detection noise std (px), scalar or one per camera.
       motion_std: (position_m, rotation_rad) per-frame motion noise std.
       init_std: (position_m, rotation_rad) prior std around ``init_pose`` (ignored when
-        initialising from the detections, which uses the Laplace covariance).
+        initialising from the detections, which uses the Laplace covariance).  A broad
+        prior is fine: the first frame's update is annealed (``ANNEAL_BELOW``).
       resampling: "stratified" (the paper's) or "systematic".
       ess_threshold: resample when ESS < ess_threshold * N.
       obs_params: full observation parameters (overrides ``pixel_sigma``).

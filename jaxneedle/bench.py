@@ -47,6 +47,11 @@ from jaxneedle.simulator import simulate
 
 #: The paper's per-frame budget for 2 points + EM at 5000 particles (s).
 PAPER_BUDGET_S = 0.03
+#: The prior of every timed run: (position m, rotation rad) std around the sequence's
+#: true first pose, as when a track is picked up from a previous one.  Tight enough that
+#: the first frame is not annealed (``api.ANNEAL_BELOW``; the library default 2 mm /
+#: 0.05 rad anneals it, a one-off few ms), so every timed frame is a tracking frame.
+BENCH_INIT_STD = (2e-4, 5e-3)
 SECTIONS = ("presets", "recompile", "scaling", "batched", "breakdown", "numpy_baseline")
 #: What ``--quick`` runs by default (each compile costs seconds; batched adds one more).
 QUICK_SECTIONS = ("presets", "recompile", "scaling", "breakdown", "numpy_baseline")
@@ -177,13 +182,15 @@ def bench_presets(
         seq = _paper_sequence(num_frames, render=model.needs_images)
         before = api.compile_count()
         start = time.perf_counter()
-        api.track(seq, model=name, num_particles=num_particles)
+        api.track(seq, model=name, num_particles=num_particles, init_std=BENCH_INIT_STD)
         first_wall = time.perf_counter() - start
         compiles = api.compile_count() - before
         walls, spf = [], []
         for _ in range(repeats):
             start = time.perf_counter()
-            result = api.track(seq, model=name, num_particles=num_particles)
+            result = api.track(
+                seq, model=name, num_particles=num_particles, init_std=BENCH_INIT_STD
+            )
             walls.append(time.perf_counter() - start)
             spf.append(result.seconds_per_frame)
         row = {
@@ -210,7 +217,13 @@ def _online_latency(model: str, num_particles: int, num_frames: int) -> dict:
     how many frames were resampled, inconsistent or re-seeded)."""
     needs_images = presets_lib.get_model(model).needs_images
     seq = _paper_sequence(num_frames + 1, render=needs_images)
-    tracker = api.Tracker(seq, model=model, num_particles=num_particles, init_pose=seq.init_pose)
+    tracker = api.Tracker(
+        seq,
+        model=model,
+        num_particles=num_particles,
+        init_pose=seq.init_pose,
+        init_std=BENCH_INIT_STD,
+    )
     latencies, poses, statuses = [], [], []
     first = None
     for t in range(seq.num_frames):
@@ -257,7 +270,7 @@ def bench_recompile(
         seq = _paper_sequence(length, seed=i)
         before = api.compile_count()
         start = time.perf_counter()
-        result = api.track(seq, model=model, num_particles=num_particles)
+        result = api.track(seq, model=model, num_particles=num_particles, init_std=BENCH_INIT_STD)
         rows.append(
             {
                 "num_frames": length,
@@ -300,7 +313,7 @@ def bench_scaling(
     for n in particle_counts:
         frames_n = _frames_for(n)
         seq = _paper_sequence(frames_n)
-        opts = api.make_options(seq.num_cameras, model, n)
+        opts = api.make_options(seq.num_cameras, model, n, init_std=BENCH_INIT_STD)
         scene = api.scene_from_sequence(seq)
         frames = api.frames_from_sequence(seq, opts.config.model.needs_images)
         state = _initial_state(seq, opts)
@@ -363,7 +376,7 @@ def bench_batched(
     rows = []
     for b in batch_sizes:
         n = max(1, particles_total // b)
-        opts = api.make_options(seqs[0].num_cameras, model, n)
+        opts = api.make_options(seqs[0].num_cameras, model, n, init_std=BENCH_INIT_STD)
         per_seq = []
         for i in range(distinct_sequences):
             seq = seqs[i]
@@ -413,7 +426,8 @@ def bench_batched(
 
 
 def bench_breakdown(num_particles: int = 5000, model: str = "2pt+em", repeats: int = 20) -> dict:
-    """One frame, stage by stage, each stage compiled on its own (medians of repeats).
+    """One frame, stage by stage, each stage compiled on its own (medians of repeats),
+    from the cloud the filter holds after frames 0-3.
 
     Stages: the 6 N motion normals alone; the motion step (normals included, with the
     regularisation jitter owed from the last resampling folded into its noise); the
@@ -423,12 +437,16 @@ def bench_breakdown(num_particles: int = 5000, model: str = "2pt+em", repeats: i
     lose fusion across stage boundaries, so their sum is near, not equal to, the step.
     """
     seq = _paper_sequence(8)
-    opts = api.make_options(seq.num_cameras, model, num_particles)
+    opts = api.make_options(seq.num_cameras, model, num_particles, init_std=BENCH_INIT_STD)
     cfg, params = opts.config, opts.params
     scene = api.scene_from_sequence(seq)
     frames = api.frames_from_sequence(seq, cfg.model.needs_images)
     frame = api.frame_at(frames, 4)
-    state = _initial_state(seq, opts)
+    # A tracking cloud: the prior run through frames 0-3, then frame 4 is timed.
+    head = jax.tree_util.tree_map(lambda a: a[:4], frames)
+    state, _ = jax.jit(lambda st, fr: pf.run(st, fr, scene, params, cfg))(
+        _initial_state(seq, opts), head
+    )
     key = jax.random.key(1)
     n = num_particles
     lw = jax.jit(
@@ -519,8 +537,9 @@ def bench_numpy_baseline(
     if baseline is None:
         return {"environment": environment(), "rows": [], "skipped": str(_BASELINE_PATH)}
     seq = _paper_sequence(num_frames, seed=seed)
-    api.track(seq, num_particles=num_particles, seed=seed)  # compile (or cache hit)
-    jax_runs = [api.track(seq, num_particles=num_particles, seed=seed) for _ in range(repeats)]
+    kwargs = dict(num_particles=num_particles, seed=seed, init_std=BENCH_INIT_STD)
+    api.track(seq, **kwargs)  # compile (or cache hit)
+    jax_runs = [api.track(seq, **kwargs) for _ in range(repeats)]
     jax_spf = _median([r.seconds_per_frame for r in jax_runs])
     err = metrics.pose_errors(jax_runs[0].pose, seq.gt_pose)
     rows = [
@@ -536,7 +555,9 @@ def bench_numpy_baseline(
         spf = []
         poses = None
         for _ in range(max(1, min(repeats, 3))):
-            poses, s = baseline.track(seq, num_particles, seed=seed, dtype=np.dtype(dtype))
+            poses, s = baseline.track(
+                seq, num_particles, seed=seed, dtype=np.dtype(dtype), init_std=BENCH_INIT_STD
+            )
             spf.append(s)
         err = metrics.pose_errors(poses, seq.gt_pose)
         rows.append(
