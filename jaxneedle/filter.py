@@ -99,18 +99,20 @@ class FilterConfig:
     #: ``jaxneedle.api`` sets 0.5 for the Gaussian models (``INCONSISTENT_ESS_FLOOR``).
     inconsistent_ess_floor: float = 0.0
     #: Annealed update of a sharp frame (resample-move tempering, as in SMC samplers:
-    #: Neal 2001, Del Moral et al. 2006): when a consistent frame's one-shot update would
-    #: leave an ESS below this fraction of N, the frame's likelihood is
-    #: applied in up to ``anneal_stages`` powers summing to 1, each the largest keeping
-    #: half of N (``resampling.tempering_exponent``), with a resampling and the
-    #: regularisation jitter (``jitter_scale``, 0.5 if that is 0) between them.  A broad
-    #: prior (a few mm and degrees around a given ``init_pose``) otherwise meets the
-    #: first frame with a handful of particles inside its likelihood, and the motion
-    #: noise takes many frames to spread them again.  The whole likelihood is used (the
-    #: last stage takes what is left); ``log_evidence`` is the one-shot estimate; the
-    #: frame carries ``STATUS_ANNEALED``.  0 (the default here) disables it and keeps it
-    #: out of the compiled step, and so does ``ess_threshold`` 0 (no resampling);
-    #: ``jaxneedle.api`` sets ``ANNEAL_BELOW`` (0.01).
+    #: Neal 2001, Del Moral et al. 2006): when a frame's one-shot update would leave an
+    #: ESS below this fraction of N, its likelihood is applied in up to
+    #: ``anneal_stages`` powers summing to 1, each the largest keeping half of N
+    #: (``resampling.tempering_exponent``), with a resampling and the regularisation
+    #: jitter (``jitter_scale``, 0.5 if that is 0) between them.  A broad prior (a few mm
+    #: and degrees around a given ``init_pose``) otherwise meets the first frame with a
+    #: handful of particles inside its likelihood, and the motion noise takes many
+    #: frames to spread them again.  The whole likelihood is used (the last stage takes
+    #: what is left); ``log_evidence`` is the one-shot estimate; the frame carries
+    #: ``STATUS_ANNEALED``.  A frame flagged inconsistent keeps the annealed update only
+    #: if the annealed cloud explains it (``_apply_anneal``; the flag is then cleared),
+    #: else its tempered one.  0 (the default here) disables it and keeps it out of the
+    #: compiled step, and so does ``ess_threshold`` 0 (no resampling); ``jaxneedle.api``
+    #: sets ``ANNEAL_BELOW`` (0.01).
     anneal_below: float = 0.0
     #: The most stages of an annealed update (the last takes the remaining exponent).
     anneal_stages: int = 8
