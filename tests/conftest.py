@@ -221,6 +221,17 @@ def _enable_compilation_cache() -> None:
     cache = os.environ.get(
         "JAXNEEDLE_TEST_CACHE", os.path.join(tempfile.gettempdir(), "jaxneedle-xla-cache")
     )
+    # Without a size limit JAX's cache takes no lock, and its writes are not atomic: a
+    # worker reading an entry while another writes it can load a truncated executable
+    # (seen once here: "Fatal Python error: Aborted" in the cache read under
+    # ``pytest -n 2``).  A limit turns on its file lock (the ``filelock`` package, in
+    # the test extra); without that package each xdist worker gets its own folder.
+    try:
+        import filelock  # noqa: F401
+
+        jax.config.update("jax_compilation_cache_max_size", 16 * 2**30)
+    except ImportError:
+        cache = os.path.join(cache, os.environ.get("PYTEST_XDIST_WORKER", "main"))
     jax.config.update("jax_compilation_cache_dir", cache)
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
