@@ -22,7 +22,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from jaxneedle import api, contract  # noqa: E402
+from jaxneedle import api, bench  # noqa: E402
 from jaxneedle import filter as pf  # noqa: E402
 from jaxneedle.metrics import pose_errors  # noqa: E402
 from jaxneedle.simulator import simulate  # noqa: E402
@@ -109,11 +109,7 @@ def main(argv=None) -> int:
             )
         print(f"| {name} | " + " | ".join(cells) + " |")
     out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    contract.write_text_atomic(
-        out,
-        contract.to_json({"particles": args.particles, "rows": rows, "summary": summary}, indent=2),
-    )
+    bench.write_json(out, {"particles": args.particles, "rows": rows, "summary": summary})
     print(f"wrote {out}")
     return 0
 

@@ -20,7 +20,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from jaxneedle import api, contract  # noqa: E402
+from jaxneedle import api, bench  # noqa: E402
 from jaxneedle.metrics import pose_errors  # noqa: E402
 from jaxneedle.simulator import Faults, simulate  # noqa: E402
 
@@ -94,7 +94,7 @@ def main(argv=None) -> int:
             "rotation_frames_median": float(np.median(rot)),
         }
     out = Path(args.out)
-    contract.write_text_atomic(out, contract.to_json({"rows": rows, "summary": summary}, indent=2))
+    bench.write_json(out, {"rows": rows, "summary": summary})
     print(f"wrote {out}")
     return 0
 

@@ -30,7 +30,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from jaxneedle import api, contract  # noqa: E402
+from jaxneedle import api, bench, contract  # noqa: E402
 from jaxneedle import filter as pf  # noqa: E402
 from jaxneedle.metrics import pose_errors  # noqa: E402
 from jaxneedle.simulator import simulate  # noqa: E402
@@ -213,7 +213,7 @@ def main(argv=None) -> int:
             f"{s['position_error_mm_first_block']:.3f}/{s['position_error_mm_last_block']:.3f} mm"
         )
     out = Path(args.out)
-    contract.write_text_atomic(out, contract.to_json(report, indent=2))
+    bench.write_json(out, report)
     print(f"wrote {out}")
     return 0
 

@@ -29,7 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
-from jaxneedle import api, contract, initialise  # noqa: E402
+from jaxneedle import api, bench, initialise  # noqa: E402
 from jaxneedle import filter as pf  # noqa: E402
 from jaxneedle.metrics import pose_errors  # noqa: E402
 from jaxneedle.simulator import simulate  # noqa: E402
@@ -136,11 +136,7 @@ def main(argv=None) -> int:
             )
         print(f"| {fault} | " + " | ".join(cells) + " |")
     out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    contract.write_text_atomic(
-        out,
-        contract.to_json({"particles": args.particles, "rows": rows, "summary": summary}, indent=2),
-    )
+    bench.write_json(out, {"particles": args.particles, "rows": rows, "summary": summary})
     print(f"wrote {out}")
     return 0
 

@@ -210,6 +210,32 @@ def sequence() -> Sequence:
     return make_sequence()
 
 
+def batch_inputs(seqs, options):
+    """(states, frames, scenes) of sequences stacked on a leading batch axis, as
+    ``filter.run_batch`` takes them: sequence b's state drawn with key b from its
+    ``api.initial_prior``; ``options`` is one ``api.Options`` for all or one per sequence."""
+    import jax.numpy as jnp
+
+    from jaxneedle import api
+    from jaxneedle import filter as pf
+
+    if isinstance(options, api.Options):
+        options = [options] * len(seqs)
+    states, frames, scenes = [], [], []
+    for b, (seq, opts) in enumerate(zip(seqs, options, strict=True)):
+        scene = api.scene_from_sequence(seq)
+        fr = api.frames_from_sequence(seq)
+        prior = api.initial_prior(seq, scene, fr, opts)
+        states.append(pf.init(jax.random.key(b), prior, opts.config))
+        frames.append(fr)
+        scenes.append(scene)
+
+    def stack(xs):
+        return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *xs)
+
+    return stack(states), stack(frames), stack(scenes)
+
+
 def _enable_compilation_cache() -> None:
     """Share XLA executables between test processes (notebook kernels, subprocesses)
     through JAX's persistent compilation cache in the temp directory."""

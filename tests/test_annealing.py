@@ -13,6 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import batch_inputs
 
 import jaxneedle as jn
 from jaxneedle import api, metrics
@@ -123,21 +124,9 @@ def test_run_batch_anneals_only_the_sequences_that_need_it():
     ``vmap(filter.run)`` (annealing computed and selected per sequence), for a batch in
     which one sequence starts from a broad prior and one from a tight one."""
     seqs = [_broad_start(seed=5, num_frames=6), _broad_start(seed=6, num_frames=6)]
-    stds = [BROAD, (1e-5, 1e-4)]
-    states, frames, scenes = [], [], []
-    for b, (seq, std) in enumerate(zip(seqs, stds, strict=True)):
-        opts = api.make_options(2, "2pt+em", 128, init_std=std)
-        scene = api.scene_from_sequence(seq)
-        fr = api.frames_from_sequence(seq)
-        prior = api.initial_prior(seq, scene, fr, opts)
-        states.append(pf.init(jax.random.key(b), prior, opts.config))
-        frames.append(fr)
-        scenes.append(scene)
-
-    def stack(xs):
-        return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *xs)
-
-    states, frames, scenes = stack(states), stack(frames), stack(scenes)
+    options = [api.make_options(2, "2pt+em", 128, init_std=std) for std in (BROAD, (1e-5, 1e-4))]
+    states, frames, scenes = batch_inputs(seqs, options)
+    opts = options[-1]
     cfg, params = opts.config, opts.params
     masks = jnp.ones((2, 6), bool)
     got_state, got = jax.jit(lambda s, f, sc, m: pf.run_batch(s, f, sc, params, cfg, m))(

@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import batch_inputs
 
 from jaxneedle import api, contract
 from jaxneedle import filter as pf
@@ -608,19 +609,7 @@ def test_run_batch_equals_vmap_of_run_through_a_reinitialisation():
         _sim(seed=4, num_frames=32).sequence,
     ]
     opts = api.make_options(2, "robust", 64, reinit_after=3)
-    states, frames, scenes = [], [], []
-    for b, seq in enumerate(seqs):
-        scene = api.scene_from_sequence(seq)
-        fr = api.frames_from_sequence(seq)
-        prior = api.initial_prior(seq, scene, fr, opts)
-        states.append(pf.init(jax.random.key(b), prior, opts.config))
-        frames.append(fr)
-        scenes.append(scene)
-
-    def stack(xs):
-        return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *xs)
-
-    states, frames, scenes = stack(states), stack(frames), stack(scenes)
+    states, frames, scenes = batch_inputs(seqs, opts)
     masks = jnp.ones((2, 32), bool).at[1, 28:].set(False)
     cfg, params = opts.config, opts.params
     got_state, got = jax.jit(lambda s, f, sc, m: pf.run_batch(s, f, sc, params, cfg, m))(
@@ -654,20 +643,7 @@ def test_run_batch_skips_frames_where_every_sequence_is_padding():
     bit, and their info is zero."""
     seqs = [_sim(seed=s, num_frames=16).sequence for s in (5, 6)]
     opts = api.make_options(2, "2pt+em", 64)
-    states, frames, scenes = [], [], []
-    for b, seq in enumerate(seqs):
-        scene = api.scene_from_sequence(seq)
-        fr = api.frames_from_sequence(seq)
-        states.append(
-            pf.init(jax.random.key(b), api.initial_prior(seq, scene, fr, opts), opts.config)
-        )
-        frames.append(fr)
-        scenes.append(scene)
-
-    def stack(xs):
-        return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *xs)
-
-    states, frames, scenes = stack(states), stack(frames), stack(scenes)
+    states, frames, scenes = batch_inputs(seqs, opts)
     cfg, params = opts.config, opts.params
     run = jax.jit(lambda s, f, sc, m: pf.run_batch(s, f, sc, params, cfg, m))
     masks = jnp.ones((2, 16), bool).at[:, 12:].set(False).at[0, 5].set(False)
