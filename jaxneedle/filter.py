@@ -526,6 +526,18 @@ def _update(
     )
 
 
+def _resampled_log_weights(log_weight: Array, idx: Array, config: FilterConfig) -> Array:
+    """The uniform log-weights of a cloud resampled by ``idx``; with
+    ``stop_gradient_resampling`` they carry the gradient of ``log_weight[idx]`` (value
+    unchanged)."""
+    n = log_weight.shape[0]
+    new = jnp.full((n,), -jnp.log(n), log_weight.dtype)
+    if config.stop_gradient_resampling:
+        picked = log_weight[idx]
+        new = new + picked - lax.stop_gradient(picked)
+    return new
+
+
 #: The ESS each stage of an annealed update keeps, as a fraction of N.
 ANNEAL_STAGE_ESS = 0.5
 
@@ -571,10 +583,7 @@ def _apply_anneal(
         k_idx, k_jit = jax.random.split(jax.random.fold_in(key, s))
         cov = estimate_lib.weighted_estimate(pos, quat, lw).pose_cov
         idx = resampler(k_idx, lw)
-        new_lw = uniform
-        if config.stop_gradient_resampling:
-            picked = lw[idx]
-            new_lw = new_lw + picked - lax.stop_gradient(picked)
+        new_lw = _resampled_log_weights(lw, idx, config)
         pos, quat = motion.sample_motion(
             k_jit, pos[idx], quat[idx], zeros6, zeros6, jitter_covariance(cov, bandwidth)
         )
@@ -668,10 +677,7 @@ def _finish(u: _Updated, config: FilterConfig) -> tuple[FilterState, StepInfo]:
     def resample(args):
         pos, q, lw_ = args
         idx = resampler(u.k_resample, lw_)
-        new_lw = jnp.full((n,), -jnp.log(n), lw_.dtype)
-        if config.stop_gradient_resampling:
-            picked = lw_[idx]
-            new_lw = new_lw + picked - lax.stop_gradient(picked)
+        new_lw = _resampled_log_weights(lw_, idx, config)
         jitter = no_jitter
         if config.jitter_scale > 0.0:
             jitter = jitter_covariance(est.pose_cov, kernel_bandwidth(n, config.jitter_scale))
