@@ -752,6 +752,7 @@ def step_batch(
     scenes: Scene,
     params: FilterParams,
     config: FilterConfig,
+    mask: Array | None = None,
 ) -> tuple[FilterState, StepInfo]:
     """``step`` for B sequences at once (leading batch axis on states, frames, scenes).
 
@@ -760,10 +761,17 @@ def step_batch(
     sequence; here each runs (for all B, kept only where needed) only on frames where at
     least one sequence needs it.
     Same values as ``vmap(step)``.
+
+    ``mask`` (B,) bool, optional: the sequences whose frame is real.  A padded one never
+    asks for the annealed update or the re-seed (its step is discarded by the caller);
+    without the mask, a sequence that ended lost would run the re-seed for the whole
+    batch on every padded frame.  Where ``mask`` is False the returned step is not
+    ``step``'s.
     """
     u = jax.vmap(lambda st, fr, sc: _update(st, fr, sc, params, config))(states, frames, scenes)
+    real = jnp.ones(u.num_obs.shape, bool) if mask is None else jnp.asarray(mask, bool)
     if _anneals(config):
-        need_anneal = jax.vmap(lambda v: _needs_anneal(v, config))(u)
+        need_anneal = jax.vmap(lambda v: _needs_anneal(v, config))(u) & real
 
         def anneal_where_needed(u_):
             new = jax.vmap(lambda a, f, c: _apply_anneal(a, f, c, params, config))(
@@ -773,7 +781,7 @@ def step_batch(
 
         u = lax.cond(jnp.any(need_anneal), anneal_where_needed, lambda u_: u_, u)
     if config.reinit_after > 0:
-        need = _needs_reseed(u, config)
+        need = _needs_reseed(u, config) & real
 
         def reseed_where_needed(u_):
             # RESEED_CHUNK sequences at a time (the candidates' eigh and LM solves are
@@ -860,7 +868,7 @@ def run_batch(
     )
 
     def real(c, f, m):
-        new, info = step_batch(c, f, scenes, params, config)
+        new, info = step_batch(c, f, scenes, params, config, m)
         return _where_batch(m, new, c), _where_batch(m, info, zero_info)
 
     def skip(c, f, m):

@@ -663,6 +663,45 @@ def test_run_batch_skips_frames_where_every_sequence_is_padding():
     assert np.all(np.asarray(got.pose)[0, 5] == 0.0) and np.any(np.asarray(got.pose)[1, 5] != 0.0)
 
 
+def test_step_batch_does_not_reseed_for_a_padded_sequence(monkeypatch):
+    """A sequence that ended lost (``lost_frames >= reinit_after``) and now sees padding
+    does not make ``step_batch`` run the re-seed branch when the mask marks it padded;
+    marked real (as every sequence is without a mask) it does.  The other sequence's
+    step is the same either way."""
+    calls = []
+    original = pf._apply_reseed
+
+    def counted(u, *args):
+        jax.debug.callback(lambda: calls.append(1))
+        return original(u, *args)
+
+    monkeypatch.setattr(pf, "_apply_reseed", counted)
+    seqs = [_sim(seed=s, num_frames=4).sequence for s in (5, 6)]
+    opts = api.make_options(2, "2pt+em", 64, reinit_after=3)
+    states, frames, scenes = batch_inputs(seqs, opts)
+    states = states._replace(lost_frames=jnp.asarray([3, 0], jnp.int32))
+    frame = jax.tree_util.tree_map(lambda a: a[:, 1], frames)
+    pad = jax.tree_util.tree_map(jnp.zeros_like, frame)  # what run_batch pads with
+    frame = jax.tree_util.tree_map(lambda p, f: jnp.stack([p[0], f[1]]), pad, frame)
+    cfg, params = opts.config, opts.params
+    step = jax.jit(lambda s, f, sc, m: pf.step_batch(s, f, sc, params, cfg, m))
+
+    masked_state, masked_info = jax.block_until_ready(
+        step(states, frame, scenes, jnp.asarray([False, True]))
+    )
+    assert calls == []
+    full_state, full_info = jax.block_until_ready(
+        step(states, frame, scenes, jnp.asarray([True, True]))
+    )
+    assert len(calls) > 0
+    for got, want in ((masked_state, full_state), (masked_info, full_info)):
+        leaves = jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want)
+        for a, b in zip(*leaves, strict=True):
+            if jnp.issubdtype(a.dtype, jax.dtypes.prng_key):
+                a, b = jax.random.key_data(a), jax.random.key_data(b)
+            np.testing.assert_array_equal(np.asarray(a)[1], np.asarray(b)[1])
+
+
 def test_run_batch_of_one_sequence_equals_run():
     """A batch of one takes ``run`` itself: the same poses and final state as ``run``
     on the unbatched sequence (padding included), with the batch axis kept."""
