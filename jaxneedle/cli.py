@@ -315,7 +315,8 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
         if value is not None
     }
     kwargs = {"overrides": overrides} if overrides else {}
-    summary = reproduce(out, quick=args.quick, progress=not args.quiet, **kwargs)
+    # The cache is the command line's (main, --cache-dir / --no-cache), not reproduce's.
+    summary = reproduce(out, quick=args.quick, progress=not args.quiet, cache_dir=False, **kwargs)
     _summary_output(args, "reproduce", out, summary)
     return EXIT_OK
 
@@ -353,6 +354,19 @@ def _add_common(parser: argparse.ArgumentParser, *, top: bool) -> None:
         action="store_true",
         default=default(False),
         help="show the full traceback instead of a one-line error message",
+    )
+    parser.add_argument(
+        "--cache-dir",
+        metavar="DIR",
+        default=default(None),
+        help="folder of the compiled-filter cache of 'track', 'demo' and 'reproduce' "
+        "(default: $JAXNEEDLE_CACHE_DIR, else ~/.cache/jaxneedle/xla)",
+    )
+    parser.add_argument(
+        "--no-cache",
+        action="store_true",
+        default=default(False),
+        help="compile every filter afresh instead of loading it from the cache",
     )
 
 
@@ -657,6 +671,26 @@ COMMANDS: tuple[str, ...] = (
 )
 
 
+#: The commands that compile a filter and keep it in the compiled-filter cache (not
+#: ``bench``: it measures compile times; the others compile nothing).
+CACHED_COMMANDS = frozenset({"track", "demo", "reproduce"})
+
+
+def _enable_cache(args: argparse.Namespace) -> None:
+    """The persistent cache of compiled filters (``jaxneedle.xla_cache``) for the
+    commands in ``CACHED_COMMANDS``, unless ``--no-cache``.  A folder that cannot be
+    used is a warning, not an error: the command then compiles as without the cache."""
+    if args.no_cache or args.command not in CACHED_COMMANDS:
+        return
+    from jaxneedle import xla_cache
+
+    try:
+        xla_cache.enable(args.cache_dir)
+    except OSError as exc:
+        where = exc.filename if exc.filename is not None else args.cache_dir
+        _warn(f"cache: cannot use {where} ({exc.strerror or exc}); compiling without a cache")
+
+
 def _fail(message: str, code: int = EXIT_USAGE) -> int:
     print(f"{PROG}: error: {_one_line(message)}", file=sys.stderr)
     return code
@@ -679,6 +713,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """
     args = build_parser().parse_args(argv)
     try:
+        _enable_cache(args)
         return int(args.func(args))
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted", file=sys.stderr)

@@ -43,7 +43,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxneedle import contract, crlb
+from jaxneedle import contract, crlb, xla_cache
 from jaxneedle.metrics import axis_angle_to_matrix, pose_errors
 from jaxneedle.observations.presets import PAPER_MODELS, PRESETS, get_model
 from jaxneedle.regrasp import LARGE_NEEDLE_DRIVER, simulate_grasp
@@ -579,15 +579,8 @@ def _plots(cfg: ExperimentConfig, cells: dict, regrasp: dict, out: Path) -> list
 
 def _enable_compilation_cache(cache_dir) -> None:
     """Persist compiled executables (a run compiles one per model: minutes on a CPU)."""
-    import jax
-
-    if cache_dir is False or jax.config.jax_compilation_cache_dir:
-        return
-    if cache_dir is None:
-        base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-        cache_dir = os.path.join(base, "jaxneedle", "xla")
-    os.makedirs(cache_dir, exist_ok=True)
-    jax.config.update("jax_compilation_cache_dir", str(cache_dir))
+    if cache_dir is not False:
+        xla_cache.enable(cache_dir)
 
 
 def reproduce(
@@ -612,8 +605,9 @@ def reproduce(
       overrides: fields to replace in the chosen configuration, e.g.
         ``{"num_particles": 5000}`` (``jaxneedle reproduce --particles 5000``); a bad
         value raises ``ValueError`` naming the field.
-      cache_dir: JAX persistent compilation cache folder; None: ``~/.cache/jaxneedle/xla``
-        unless JAX already has one configured; False: leave JAX's setting alone.
+      cache_dir: JAX persistent compilation cache folder (``jaxneedle.xla_cache.enable``);
+        None: ``xla_cache.default_dir()`` unless JAX already has one configured; False:
+        leave JAX's setting alone.
 
     Returns:
       A summary dict: ``summary_line``, ``targets``, ``files``, ``wall_s``, ``config``.

@@ -250,8 +250,8 @@ def _enable_compilation_cache() -> None:
     # Without a size limit JAX's cache takes no lock, and its writes are not atomic: a
     # worker reading an entry while another writes it can load a truncated executable
     # (seen once here: "Fatal Python error: Aborted" in the cache read under
-    # ``pytest -n 2``).  A limit turns on its file lock (the ``filelock`` package, in
-    # the test extra); without that package each xdist worker gets its own folder.
+    # ``pytest -n 2``).  A limit turns on its file lock (the ``filelock`` package, a
+    # dependency); without that package each xdist worker gets its own folder.
     try:
         import filelock  # noqa: F401
 

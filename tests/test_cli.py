@@ -584,13 +584,18 @@ def test_directory_commands_wiring(tmp_path, capsys, monkeypatch, command, modul
     code, out, _ = run([command, "--out", tmp_path / "o", "--quick"], capsys)
     assert code == 0 and out == f"{command}: 1.25 mm\n"
     expected = {"quick": True} if command == "bench" else {"quick": True, "progress": True}
+    if command == "reproduce":  # the command line's cache, not reproduce's own
+        expected["cache_dir"] = False
     assert calls[-1] == (tmp_path / "o", expected)
     code, out, _ = run(["--quiet", "--json", command, "--out", tmp_path / "o"], capsys)
     assert code == 0
     payload = json.loads(out)
     assert payload["position_mm"] == 1.25 and payload["out_dir"] == str(tmp_path / "o")
     if command != "bench":
-        assert calls[-1][1] == {"quick": False, "progress": False}
+        assert {k: v for k, v in calls[-1][1].items() if k != "cache_dir"} == {
+            "quick": False,
+            "progress": False,
+        }
 
 
 @pytest.mark.slow
@@ -712,3 +717,63 @@ def test_track_warns_when_the_flags_say_the_track_is_lost(files, capsys, monkeyp
     status[:3] = pf.STATUS_INCONSISTENT
     code, _, err = run(argv, capsys)
     assert code == 0 and err.startswith("jaxneedle: warning: 3 of 10 frames are flagged")
+
+
+@pytest.mark.parametrize(
+    "command, module, func",
+    [
+        ("demo", "jaxneedle.demo", "run_demo"),
+        ("reproduce", "jaxneedle.experiments", "reproduce"),
+        ("bench", "jaxneedle.bench", "run_suite"),
+    ],
+)
+def test_compiled_filter_cache_options(tmp_path, capsys, monkeypatch, command, module, func):
+    """The commands that compile a filter turn the cache on (``--cache-dir``, default
+    None: ``xla_cache.default_dir()``) unless ``--no-cache``; ``bench`` never does (it
+    times compilation), nor do the commands that compile nothing."""
+    from jaxneedle import xla_cache
+
+    enabled = []
+    monkeypatch.setattr(xla_cache, "enable", lambda d=None: enabled.append(d))
+
+    def fake(out_dir, **kwargs):
+        return {"summary_line": f"{command}: ok"}
+
+    monkeypatch.setitem(sys.modules, module, types.SimpleNamespace(**{func: fake}))
+    cache = str(tmp_path / "cache")
+    for argv, want in (
+        ([command, "--out", tmp_path / "o"], [None]),
+        (["--cache-dir", cache, command, "--out", tmp_path / "o"], [cache]),
+        ([command, "--out", tmp_path / "o", "--cache-dir", cache, "--no-cache"], []),
+    ):
+        enabled.clear()
+        code, _, err = run(argv, capsys)
+        assert code == 0, err
+        assert enabled == ([] if command == "bench" else want)
+    enabled.clear()
+    code, _, err = run(["--cache-dir", cache, "simulate", "-o", tmp_path / "s.npz"], capsys)
+    assert code == 0, err
+    assert enabled == []
+
+
+def test_an_unusable_cache_folder_is_a_warning(tmp_path, capsys, monkeypatch):
+    """A cache folder that cannot be created is one warning line; the command runs."""
+    from jaxneedle import xla_cache
+
+    def refuse(d=None):
+        raise PermissionError(13, "Permission denied", str(d))
+
+    monkeypatch.setattr(xla_cache, "enable", refuse)
+    calls = []
+
+    def fake(out_dir, **kwargs):
+        calls.append(out_dir)
+        return {"summary_line": "demo: ok"}
+
+    monkeypatch.setitem(sys.modules, "jaxneedle.demo", types.SimpleNamespace(run_demo=fake))
+    code, out, err = run(["--quiet", "--cache-dir", "/nope", "demo", "--out", tmp_path], capsys)
+    assert code == 0 and out == "demo: ok\n" and calls == [tmp_path]
+    assert err == (
+        "jaxneedle: warning: cache: cannot use /nope (Permission denied); "
+        "compiling without a cache\n"
+    )
