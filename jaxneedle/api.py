@@ -307,18 +307,27 @@ def initial_prior(
         std = jnp.asarray([pos_std] * 3 + [rot_std] * 3, DTYPE)
         return pf.prior_from_pose(jnp.asarray(seq.init_pose, DTYPE), std)
     t0 = _first_initialisable_frame(seq)
-    k = max(1, min(window, seq.num_frames - t0))
-    win = jax.tree_util.tree_map(lambda a: a[t0 : t0 + k], frames)
-    prior, ok = _prior_from_frames_jit(win, scene, opts.params.obs.sigma_px)
+    prior, ok = _automatic_prior(seq, scene, frames, opts, t0, window)
     if not bool(ok):
         raise ValueError(
             f"init_pose: could not reconstruct a needle pose from frame {t0}'s detections; "
             "pass init_pose"
         )
+    return prior
+
+
+def _automatic_prior(
+    seq: Sequence, scene: Scene, frames: Frame, opts: Options, t0: int, window: int
+) -> tuple[pf.Prior, jax.Array]:
+    """The automatic start from frame ``t0`` (its window of up to ``window`` frames),
+    moved back to before frame 0; and whether any candidate was found."""
+    k = max(1, min(window, seq.num_frames - t0))
+    win = jax.tree_util.tree_map(lambda a: a[t0 : t0 + k], frames)
+    prior, ok = _prior_from_frames_jit(win, scene, opts.params.obs.sigma_px)
     actions = seq.actions if seq.actions is not None else np.zeros((seq.num_frames, 6))
     if t0 > 0 or np.any(actions[0] != 0):
         prior = _transport_back(prior, actions, t0)
-    return prior
+    return prior, ok
 
 
 # --------------------------------------------------------------------------- offline
@@ -849,6 +858,46 @@ class Tracker:
             gt_pose=None,
         )
         return contract.validate_sequence(one)
+
+    def warmup(self) -> float:
+        """Compile what the first ``update`` runs, on stand-in data, so that no update in
+        a control loop waits for the compiler (10-40 s on a CPU; less with the
+        compiled-filter cache, ``jaxneedle.xla_cache``).
+
+        Runs the start (the prior around ``init_pose``, or the automatic start from one
+        frame's detections, moved back by the frame's action) and one step of a
+        throwaway filter.  The tracker itself is untouched: the next ``update`` is still
+        its first frame.
+
+        Returns:
+          The seconds it took.
+        """
+        begin = time.perf_counter()
+        c, m = self._template.num_cameras, self._template.num_body
+        none = {
+            "tail": np.zeros((c, 2)),
+            "tail_valid": np.zeros(c, bool),
+            "tip": np.zeros((c, 2)),
+            "tip_valid": np.zeros(c, bool),
+            "body": np.zeros((c, m, 2)),
+            "body_valid": np.zeros((c, m), bool),
+        }
+        image = None
+        if self._opts.config.model.needs_images:
+            w, h = (int(v) for v in self._template.image_size[0])
+            image = np.zeros((c, h, w), np.uint8)
+        # A non-zero action, so that the automatic start's transport back runs as well.
+        det, act, frame = self._frame(none, np.full(6, 1e-6), image)
+        one = self._first_frame_sequence(det, act)
+        frames = frames_from_sequence(one)
+        if one.init_pose is not None:
+            prior = initial_prior(one, self._scene, frames, self._opts)
+        else:  # no candidates from an empty frame, but the same programs
+            prior, _ = _automatic_prior(one, self._scene, frames, self._opts, 0, 1)
+        state = pf.init(jax.random.key(self._opts.seed), prior, self._opts.config)
+        out = _online_step(state, frame, self._scene, self._opts.params, self._opts.config)
+        jax.block_until_ready(out)
+        return time.perf_counter() - begin
 
     def update(self, detections, action=None, detection_image=None) -> Estimate:
         """Fuse one frame of detections (per-camera arrays, no T axis) and an action (6,).

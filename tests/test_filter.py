@@ -295,6 +295,42 @@ def test_tracker_online_nccs_equals_offline_track():
     np.testing.assert_allclose(np.stack([e.ess for e in online]), offline.ess, rtol=1e-5)
 
 
+#: JAX's monitoring events for tracing a function and compiling it.
+_COMPILE_EVENTS = (
+    "/jax/core/compile/jaxpr_trace_duration",
+    "/jax/core/compile/backend_compile_duration",
+)
+
+
+@pytest.mark.parametrize("start", ["init_pose", "automatic"])
+def test_tracker_warmup_leaves_nothing_to_compile(start):
+    """After ``warmup`` the first updates (the start, then steps) trace and compile
+    nothing (JAX's monitoring events), and give a fresh tracker's estimates."""
+    sim = simulate(scene="paper", motion="moving", num_frames=3, seed=3, include_init_pose=True)
+    seq = sim.sequence if start == "init_pose" else sim.sequence._replace(init_pose=None)
+    tracker = jn.Tracker(seq, num_particles=128, seed=4)
+    assert tracker.warmup() > 0.0
+    assert tracker.state is None and tracker.frames_seen == 0
+    events = []
+
+    def listen(name, seconds, **kwargs):
+        if name in _COMPILE_EVENTS:
+            events.append(name)
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        warm = [tracker.update(contract.frame_detections(seq, t), seq.actions[t]) for t in range(3)]
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    assert events == []
+    fresh = jn.Tracker(seq, num_particles=128, seed=4)
+    for t, est in enumerate(warm):
+        want = fresh.update(contract.frame_detections(seq, t), seq.actions[t])
+        np.testing.assert_array_equal(est.pose, want.pose)
+        np.testing.assert_array_equal(est.pose_cov, want.pose_cov)
+    assert tracker.frames_seen == 3
+
+
 def test_tracker_checks_the_detection_image():
     seq = _nccs_sequence(2)
     det, image = contract.frame_detections(seq, 0), seq.detection_image[0]
