@@ -237,9 +237,18 @@ def _mask(
     return mask
 
 
+#: A detected pixel coordinate larger than this in magnitude (px) counts as not detected,
+#: as a NaN does: no image is this large, and in float32 the likelihood terms of a far
+#: larger one overflow (a 1e30 px pixel made the frame's update a weight collapse, so
+#: the frame's good points were lost with it).
+MAX_PIXEL_MAGNITUDE = 1e6
+
+
 def _invalidate_nonfinite(px: np.ndarray, mask: np.ndarray) -> None:
-    """In place: a pixel with any non-finite coordinate becomes invalid and (0, 0)."""
-    bad = ~np.all(np.isfinite(px), axis=-1)
+    """In place: a pixel with a non-finite coordinate, or one beyond
+    ``MAX_PIXEL_MAGNITUDE``, becomes invalid and (0, 0)."""
+    with np.errstate(invalid="ignore"):
+        bad = ~np.all(np.abs(px) <= MAX_PIXEL_MAGNITUDE, axis=-1)  # NaN compares False
     if np.any(bad):
         mask[bad] = False
         px[bad] = 0.0
@@ -328,8 +337,9 @@ def validate_sequence(seq: Sequence) -> Sequence:
     The copy holds float64 arrays, bool masks, an int64 ``image_size`` and Python
     floats for ``needle_radius`` / ``needle_arc``; optional fields stay ``None`` when
     absent (missing ``actions`` mean zero motion, see README.md).  A pixel with a NaN
-    or infinite coordinate counts as not detected: its mask entry becomes False and
-    its value ``(0.0, 0.0)``, so no NaN reaches the filter.  The input is not modified.
+    or infinite coordinate, or one beyond ``MAX_PIXEL_MAGNITUDE`` (1e6 px), counts as
+    not detected: its mask entry becomes False and its value ``(0.0, 0.0)``, so no NaN
+    reaches the filter.  The input is not modified.
 
     Args:
       seq: the sequence to check (a `Sequence`; array-likes are accepted per field).
@@ -427,7 +437,8 @@ def validate_detections(
 ) -> dict[str, np.ndarray]:
     """Validates one frame's detections (no T axis) for a rig of C cameras with M body
     slots, the per-frame form of ``validate_sequence``'s detection checks: shapes,
-    dtypes, and a pixel with a NaN or infinite coordinate counts as not detected.
+    dtypes, and a pixel with a NaN or infinite coordinate (or one beyond
+    ``MAX_PIXEL_MAGNITUDE``) counts as not detected.
     Missing keys mean "not detected" (zeros, all invalid).
 
     Returns:

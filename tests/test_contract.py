@@ -143,6 +143,29 @@ def test_nan_and_inf_pixels_become_invalid_zeros():
         assert np.all(np.isfinite(px))
 
 
+def test_pixels_beyond_the_magnitude_limit_become_invalid_zeros():
+    """A finite pixel beyond ``MAX_PIXEL_MAGNITUDE`` counts as not detected (its float32
+    likelihood could overflow); one at the limit, or just outside the image, is kept."""
+    limit = contract.MAX_PIXEL_MAGNITUDE
+    seq = make_sequence()
+    seq.tail[1, 0, 0] = 1e30
+    seq.tip[2, 1, 1] = -np.nextafter(limit, np.inf)
+    seq.body[0, 1, 2, 0] = 1e300
+    seq.tail[3, 1] = [limit, -limit]
+    seq.body[1, 0, 0] = [-5.0, 400.0]
+    out = validate_sequence(seq)
+    assert not out.tail_valid[1, 0] and not out.tip_valid[2, 1] and not out.body_valid[0, 1, 2]
+    for px in (out.tail[1, 0], out.tip[2, 1], out.body[0, 1, 2]):
+        np.testing.assert_array_equal(px, [0.0, 0.0])
+    assert out.tail_valid[3, 1] and out.body_valid[1, 0, 0]
+    np.testing.assert_array_equal(out.tail[3, 1], [limit, -limit])
+    assert out.tail_valid.sum() == seq.tail_valid.sum() - 1
+    det = contract.frame_detections(seq, 0)
+    det["tail"][1] = [0.0, 2e6]
+    got = contract.validate_detections(det, seq.num_cameras, seq.num_body)
+    assert not got["tail_valid"][1] and got["tail_valid"][0] and seq.tail_valid[0, 1]
+
+
 def test_integer_masks_must_be_zero_or_one():
     seq = make_sequence()
     assert validate_sequence(seq._replace(tip_valid=seq.tip_valid.astype(np.int64))).tip_valid.all()

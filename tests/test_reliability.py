@@ -373,8 +373,8 @@ def test_reinitialisation_refuses_inexplicable_detections(step_setup):
 
 
 def test_handled_inputs_run_through_the_filter():
-    """NaN / inf pixels (invalid after validation) and huge finite pixels (past float32:
-    inf on the device) go through the real filter without NaN out."""
+    """NaN / inf pixels and huge finite ones (beyond ``contract.MAX_PIXEL_MAGNITUDE``:
+    all invalid after validation) go through the real filter without NaN out."""
     sim = _sim(None, seed=6)
     seq = sim.sequence
     tail, body = seq.tail.copy(), seq.body.copy()
@@ -383,7 +383,7 @@ def test_handled_inputs_run_through_the_filter():
     body[7, 0, 1] = -np.inf
     tail[8, 0] = 1e300  # finite float64, inf in float32
     body[9, 1, 0] = 1e30
-    tail[10:13] = 1e12  # huge but finite in float32, both cameras
+    tail[10:13] = 1e12  # finite in float32, both cameras
     r = _track(seq._replace(tail=tail, body=body))
     _assert_finite_result(r)
     err = pose_errors(r.pose, seq.gt_pose)["position_mm"]
