@@ -76,6 +76,11 @@ def environment() -> dict:
         "python": platform.python_version(),
         "machine": platform.machine(),
         "cpu_count": os.cpu_count(),
+        # The CPUs this process may run on (``taskset``, cgroups): XLA sizes its thread
+        # pool by them.
+        "usable_cpus": (
+            len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+        ),
         "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
     }
@@ -679,7 +684,8 @@ def section_header(section: str, result: dict, command: str) -> str:
             f"command: `{command}`",
             f"device: {', '.join(env.get('devices', []))} ({env.get('device_kind')}); "
             f"JAX {env.get('jax_version')}, jaxlib {env.get('jaxlib_version')}; "
-            f"{env.get('cpu_count')} CPUs, load {env.get('load_average')}",
+            f"{env.get('cpu_count')} CPUs ({env.get('usable_cpus')} usable), "
+            f"load {env.get('load_average')}",
             "" if not extra else "; ".join(f"{k} = {_fmt_extra(v)}" for k, v in extra.items()),
         ]
     )
