@@ -1,7 +1,8 @@
 """A persistent cache of compiled filters (JAX's compilation cache), for the shell.
 
-Every new process compiles its filter again: 20-45 s on a 2-core CPU for the bigger
-models, most of each ``jaxneedle track`` call on a short sequence.  JAX can keep the
+Every new process compiles its filter again: most of the 24 s (``2pt+em``) to 44 s
+(``robust``) that ``jaxneedle track`` takes on a 60-frame sequence on a 2-core CPU
+(README, Command line, has the figures with the cache).  JAX can keep the
 compiled programs on disk; a later process with the same model, shapes and JAX version
 loads them instead.  The command line turns this on (``--no-cache`` turns it off,
 ``--cache-dir`` moves it); a Python user calls ``enable()`` once, before the first
@@ -20,7 +21,7 @@ from pathlib import Path
 
 #: Environment variable naming the cache folder (the default of ``enable``).
 ENV_DIR = "JAXNEEDLE_CACHE_DIR"
-#: Size limit of the cache folder (bytes); a compiled filter takes 10-100 kB.
+#: Size limit of the cache folder (bytes); the programs of one ``track`` run take 1-3 MB.
 DEFAULT_MAX_BYTES = 2 * 2**30
 
 
@@ -70,8 +71,8 @@ def enable(
     if not os.access(path, os.W_OK | os.X_OK):
         raise PermissionError(13, "not writable", str(path))
     jax.config.update("jax_compilation_cache_max_size", int(max_bytes))
-    # Every compiled program, however quick to compile: a filter is a few dozen of them
-    # (the step, the automatic start, the host-side helpers), most of them small.
+    # Every compiled program, however quick to compile: a ``track`` run is about a
+    # hundred of them (the step, the automatic start, small helpers), most of them small.
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_compilation_cache_dir", str(path))
     return path
