@@ -237,8 +237,9 @@ def batch_inputs(seqs, options):
 
 
 def _enable_compilation_cache() -> None:
-    """Share XLA executables between test processes (notebook kernels, subprocesses)
-    through JAX's persistent compilation cache in the temp directory."""
+    """Share XLA executables between the test workers, and keep them for later runs,
+    through JAX's persistent compilation cache in the temp directory (the notebook
+    kernels and subprocesses compile on their own)."""
     import os
     import tempfile
 
@@ -248,10 +249,11 @@ def _enable_compilation_cache() -> None:
         "JAXNEEDLE_TEST_CACHE", os.path.join(tempfile.gettempdir(), "jaxneedle-xla-cache")
     )
     # Without a size limit JAX's cache takes no lock, and its writes are not atomic: a
-    # worker reading an entry while another writes it can load a truncated executable
-    # (seen once here: "Fatal Python error: Aborted" in the cache read under
-    # ``pytest -n 2``).  A limit turns on its file lock (the ``filelock`` package, a
-    # dependency); without that package each xdist worker gets its own folder.
+    # worker reading an entry while another writes it could load a truncated one.  A
+    # limit turns on its file lock (the ``filelock`` package, a dependency); without
+    # that package each xdist worker gets its own folder.  (A worker aborted inside
+    # ``deserialize_executable`` twice, in the same test, once before the lock and once
+    # with it, and the test passed when rerun: README, Command line.)
     try:
         import filelock  # noqa: F401
 
