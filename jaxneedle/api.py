@@ -873,21 +873,13 @@ class Tracker:
           The seconds it took.
         """
         begin = time.perf_counter()
-        c, m = self._template.num_cameras, self._template.num_body
-        none = {
-            "tail": np.zeros((c, 2)),
-            "tail_valid": np.zeros(c, bool),
-            "tip": np.zeros((c, 2)),
-            "tip_valid": np.zeros(c, bool),
-            "body": np.zeros((c, m, 2)),
-            "body_valid": np.zeros((c, m), bool),
-        }
         image = None
         if self._opts.config.model.needs_images:
             w, h = (int(v) for v in self._template.image_size[0])
-            image = np.zeros((c, h, w), np.uint8)
-        # A non-zero action, so that the automatic start's transport back runs as well.
-        det, act, frame = self._frame(none, np.full(6, 1e-6), image)
+            image = np.zeros((self._template.num_cameras, h, w), np.uint8)
+        # No detections (missing keys: zeros, all invalid, ``contract.validate_detections``)
+        # and a non-zero action, so that the automatic start's transport back runs too.
+        det, act, frame = self._frame({}, np.full(6, 1e-6), image)
         one = self._first_frame_sequence(det, act)
         frames = frames_from_sequence(one)
         if one.init_pose is not None:
