@@ -565,14 +565,15 @@ def test_from_dlc_errors_name_the_cli_options(tmp_path, capsys):
     np.testing.assert_allclose(seq.tail[:, 0], xy[:, 1, 0])
 
 
-@pytest.mark.parametrize(
-    "command, module, func",
-    [
-        ("demo", "jaxneedle.demo", "run_demo"),
-        ("reproduce", "jaxneedle.experiments", "reproduce"),
-        ("bench", "jaxneedle.bench", "run_suite"),
-    ],
-)
+#: The commands that write into a folder: (command, module, the function it calls).
+DIRECTORY_COMMANDS = [
+    ("demo", "jaxneedle.demo", "run_demo"),
+    ("reproduce", "jaxneedle.experiments", "reproduce"),
+    ("bench", "jaxneedle.bench", "run_suite"),
+]
+
+
+@pytest.mark.parametrize("command, module, func", DIRECTORY_COMMANDS)
 def test_directory_commands_wiring(tmp_path, capsys, monkeypatch, command, module, func):
     calls = []
 
@@ -719,14 +720,7 @@ def test_track_warns_when_the_flags_say_the_track_is_lost(files, capsys, monkeyp
     assert code == 0 and err.startswith("jaxneedle: warning: 3 of 10 frames are flagged")
 
 
-@pytest.mark.parametrize(
-    "command, module, func",
-    [
-        ("demo", "jaxneedle.demo", "run_demo"),
-        ("reproduce", "jaxneedle.experiments", "reproduce"),
-        ("bench", "jaxneedle.bench", "run_suite"),
-    ],
-)
+@pytest.mark.parametrize("command, module, func", DIRECTORY_COMMANDS)
 def test_compiled_filter_cache_options(tmp_path, capsys, monkeypatch, command, module, func):
     """The commands that compile a filter turn the cache on (``--cache-dir``, default
     None: ``xla_cache.default_dir()``) unless ``--no-cache``; ``bench`` never does (it
