@@ -284,8 +284,15 @@ def test_nccs_blur_matches_opencv_sepfilter(x64):
     params = default_obs_params(2, 1.0, dtype=jnp.float64)
     feats = nccs.prepare_nccs(_nccs_frame(image), params)
     kernel = np.exp(-0.5 * np.arange(-5.0, 6.0) ** 2 / 1.5**2)
+    r = nccs.BLUR_RADIUS_PX
+    assert feats.blurred.shape == (2, 40 + 2 * r, 56 + 2 * r)
     for c in range(2):
         ref = cv2.sepFilter2D(image[c], cv2.CV_64F, kernel, kernel, borderType=cv2.BORDER_CONSTANT)
+        inner = np.asarray(feats.blurred[c, r:-r, r:-r])
+        np.testing.assert_allclose(inner, ref, rtol=1e-5, atol=1e-6)
+        # the margin: the blur of the zero-padded image, where splats just outside read
+        padded = np.pad(image[c], r)
+        ref = cv2.sepFilter2D(padded, cv2.CV_64F, kernel, kernel, borderType=cv2.BORDER_CONSTANT)
         np.testing.assert_allclose(np.asarray(feats.blurred[c]), ref, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(np.asarray(feats.sum_d), image.sum(axis=(1, 2)), rtol=1e-5)
     np.testing.assert_allclose(np.asarray(feats.sum_d2), (image**2).sum(axis=(1, 2)), rtol=1e-5)
@@ -321,12 +328,7 @@ def test_nccs_closed_form_equals_the_ncc_of_the_rendered_image(x64):
     def ncc_jax(centers):
         return float(
             nccs.ncc_closed_form(
-                jnp.asarray(centers),
-                feats.corners[0],
-                feats.sum_d[0],
-                feats.sum_d2[0],
-                feats.num_pixels,
-                jnp.float64(width),
+                jnp.asarray(centers), jnp.ones(len(centers), bool), feats, 0, jnp.float64(width)
             )
         )
 
@@ -338,6 +340,62 @@ def test_nccs_closed_form_equals_the_ncc_of_the_rendered_image(x64):
     # the explicit rendering helper is the NumPy rendering
     rendered = np.asarray(nccs.render_splats(jnp.asarray(integer), h, w, jnp.float64(width)))
     np.testing.assert_allclose(rendered, render_np(integer), rtol=1e-12)
+
+
+def test_nccs_closed_form_is_the_ncc_of_the_rendering_inside_the_image(x64):
+    """A needle that leaves the image: the closed form against the NCC of the splat
+    image as a renderer draws it, inside the image only (float64 NumPy).  Splats across
+    the left and bottom edges, in the corner, and a few pixels outside (they still read
+    the detections their tails cover); splats behind the camera are not drawn.  Here the
+    closed form is within 0.011 of the rendering's NCC (about 0.5; centres between
+    pixels, so bilinear sampling is part of it).  Before the in-image shares it counted
+    every splat's whole mass and was 0.12-0.16 too low in these four cases."""
+    from jaxneedle.observations import nccs
+
+    rng = np.random.default_rng(8)
+    h, w, width = 48, 64, 1.5
+    ys, xs = np.mgrid[0:h, 0:w]
+
+    def render_np(centers):
+        d2 = (xs[..., None] - centers[:, 0]) ** 2 + (ys[..., None] - centers[:, 1]) ** 2
+        return np.exp(-0.5 * d2 / width**2).sum(axis=-1)
+
+    t = np.linspace(0.0, 1.0, 16)
+    # an arc of 16 splats about 1.6 px apart, from (-8, 30) into the image
+    cut_left = np.stack([-8.0 + 24.0 * t, 30.0 - 6.0 * np.sin(np.pi * t)], axis=-1)
+    cut_bottom = np.stack([20.0 + 24.0 * t, 40.0 + 12.0 * t], axis=-1)
+    corner = np.stack([-4.0 + 12.0 * t, 52.0 - 12.0 * t], axis=-1)
+    image = render_np(np.concatenate([cut_left, cut_bottom, corner]) + rng.normal(0, 0.7, (48, 2)))
+    image = (image + 0.1 * rng.random((h, w)))[None]
+    params = default_obs_params(1, 1.0, dtype=jnp.float64)
+    feats = nccs.prepare_nccs(_nccs_frame(image), params)
+
+    def ncc_np(centers):
+        return np.corrcoef(image[0].ravel(), render_np(centers).ravel())[0, 1]
+
+    def ncc_jax(centers, in_front=None):
+        if in_front is None:
+            in_front = np.ones(len(centers), bool)
+        return float(
+            nccs.ncc_closed_form(
+                jnp.asarray(centers), jnp.asarray(in_front), feats, 0, jnp.float64(width)
+            )
+        )
+
+    for centers in (cut_left, cut_bottom, corner, cut_left + [-3.0, 0.0]):
+        want = ncc_np(centers)
+        assert 0.2 < want < 0.98
+        assert abs(ncc_jax(centers) - want) < 0.02, (ncc_jax(centers), want)
+    # Behind the camera: those splats are not drawn.  Their (meaningless) pixels sit
+    # on the detections, so counting them would raise the NCC.
+    behind = np.arange(16) < 6
+    moved = np.where(behind[:, None], cut_bottom, cut_left)
+    want = ncc_np(cut_left[~behind])
+    assert abs(ncc_jax(moved, ~behind) - want) < 0.02
+    assert ncc_jax(moved) > want + 0.05
+    # Wholly outside (beyond the margin): no overlap, a finite NCC of about 0.
+    assert abs(ncc_jax(cut_left - [80.0, 0.0])) < 0.02
+    assert abs(ncc_jax(cut_left, np.zeros(16, bool))) < 1e-6
 
 
 def _four_read_bilinear(image, px):
@@ -378,7 +436,7 @@ def test_nccs_corner_gather_equals_the_four_pixel_bilinear_sample():
     ).astype(np.float32)
     corners = nccs.corner_stack(image)
     assert corners.shape == (10, 14, 4)
-    got = nccs.bilinear_from_corners(corners, jnp.asarray(px))
+    got = nccs.bilinear_from_corners(corners, jnp.asarray(px))[:, 0]
     want = _four_read_bilinear(image, jnp.asarray(px))
     np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
     assert np.all(np.asarray(got)[-2:] == 0.0)
