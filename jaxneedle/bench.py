@@ -441,7 +441,7 @@ def bench_breakdown(num_particles: int = 5000, model: str = "2pt+em", repeats: i
     (indices and gather); and the whole ``filter.step``.  Separately compiled stages
     lose fusion across stage boundaries, so their sum is near, not equal to, the step.
     """
-    seq = _paper_sequence(8)
+    seq = _paper_sequence(8, render=presets_lib.get_model(model).needs_images)
     opts = api.make_options(seq.num_cameras, model, num_particles, init_std=BENCH_INIT_STD)
     cfg, params = opts.config, opts.params
     scene = api.scene_from_sequence(seq)
@@ -816,8 +816,8 @@ def _headline(results: dict) -> dict:
         head["nccs offline ms/frame"] = rows["nccs"]["offline_ms_per_frame"]
     if results.get("numpy_baseline", {}).get("jax_speedup") is not None:
         head["speed-up vs NumPy"] = results["numpy_baseline"]["jax_speedup"]
-    if "scaling" in results:
-        head["time slope in N"] = results["scaling"]["time_slope"]
+    if "scaling" in results and math.isfinite(results["scaling"]["time_slope"]):
+        head["time slope in N"] = results["scaling"]["time_slope"]  # needs two N or more
     if "batched" in results:
         head["min batched particle-updates/s"] = results["batched"]["min_particle_updates_per_s"]
     if "recompile" in results:

@@ -24,6 +24,12 @@ needs_baseline = pytest.mark.skipif(baseline is None, reason="benchmarks/ not in
 # ----------------------------------------------------------------------------- suite
 
 
+def test_headline_leaves_out_a_slope_from_a_single_size():
+    """Quick mode times one N: no slope to report (it was printed as nan)."""
+    assert "time slope in N" not in bench._headline({"scaling": {"time_slope": math.nan}})
+    assert bench._headline({"scaling": {"time_slope": 0.98}}) == {"time slope in N": 0.98}
+
+
 def test_suite_quick_smoke(tmp_path):
     """``run_suite`` in quick mode (two cheap sections) writes JSON and a summary."""
     summary = bench.run_suite(tmp_path, quick=True, sections=("recompile", "numpy_baseline"))
