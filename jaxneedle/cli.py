@@ -4,24 +4,44 @@ Each command imports the module it needs lazily, so a missing optional module on
 breaks that command, and ``jaxneedle --help`` stays fast.  Bad input (a missing or
 corrupt file, a contract violation, an unknown model name) ends in ONE line on
 stderr, ``jaxneedle: error: <message>``, and exit status 2; nothing is written then.
-Any other exception is a bug: it also ends in one line (``internal error: ...``, exit
-status 1); ``--debug`` shows the traceback instead.
+Running out of memory is exit status 1 with a plain message.  Any other exception is a
+bug: it also ends in one line (``internal error: ...``, exit status 1).  ``--debug``
+adds the traceback and keeps the exit status.  Ctrl-C (SIGINT), SIGTERM and SIGHUP end
+the command with ``jaxneedle: interrupted`` / ``terminated`` and exit status 130 /
+128 + the signal number; a file being written is then removed, never left partial.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import math
+import signal
 import sys
+import traceback
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from jaxneedle import contract, metrics
+from jaxneedle import __version__, contract, metrics
 
 PROG = "jaxneedle"
+#: The presets of ``jaxneedle.observations.presets.PRESETS``, for ``track --help``
+#: without importing JAX (a test keeps the two lists equal).
+MODEL_NAMES = (
+    "pose",
+    "fps",
+    "nccs",
+    "1pt+ep",
+    "2pt+ep",
+    "1pt+em",
+    "2pt+em",
+    "2pt+em-arc",
+    "robust",
+)
 EXIT_OK = 0
 EXIT_INTERNAL = 1
 EXIT_USAGE = 2
@@ -49,6 +69,11 @@ def _emit(args: argparse.Namespace, line: str, payload: dict[str, Any]) -> None:
         print(contract.to_json(payload))
     else:
         print(line)
+
+
+def _count(n: int, noun: str) -> str:
+    """``1 frame``, ``2 frames``."""
+    return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
 
 
 def _one_line(message: str) -> str:
@@ -91,9 +116,93 @@ def _output_path(output: str, *inputs: str | None) -> Path:
     return out
 
 
+def _npz_members(path: str) -> set[str]:
+    """The array names stored in an ``.npz`` file (empty when it cannot be listed)."""
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(path) as archive:
+            return {name.removesuffix(".npy") for name in archive.namelist()}
+    except (OSError, zipfile.BadZipFile):
+        return set()
+
+
+def _load(kind: str, path: str) -> Any:
+    """``contract.load_sequence`` (kind ``"sequence"``) or ``load_result`` (``"result"``),
+    with the file's name in front of a contract error (commands such as ``evaluate`` read
+    two files), and a hint when the file holds the other kind."""
+    load = contract.load_sequence if kind == "sequence" else contract.load_result
+    try:
+        return load(path)
+    except contract.ContractError as err:
+        message = str(err)
+        if message.startswith("path: "):  # names the file already
+            raise
+        members = _npz_members(path)
+        other, other_keys = (
+            ("result", contract.RESULT_KEYS)
+            if kind == "sequence"
+            else ("sequence", contract.REQUIRED_SEQUENCE_KEYS)
+        )
+        if members and set(other_keys) <= members:
+            message += f" (this file holds a {other}, not a {kind})"
+        raise contract.ContractError(f"{path}: {message}") from None
+
+
+def _call(func: Callable[..., Any], options: dict[str, str], *args: Any, **kwargs: Any) -> Any:
+    """``func(*args, **kwargs)``; a ValueError that starts with the name of one of its
+    keyword arguments (``pixel_sigma: ...``) names the command-line option instead
+    (``--pixel-sigma: ...``).  Contract errors name the file's keys and stay as they are."""
+    try:
+        return func(*args, **kwargs)
+    except ValueError as err:
+        name, sep, rest = str(err).partition(": ")
+        if sep and name in options and not isinstance(err, contract.ContractError):
+            raise ValueError(f"{options[name]}: {rest}") from err
+        raise
+
+
+_TRACK_OPTIONS = {
+    "model": "--model",
+    "num_particles": "--particles",
+    "seed": "--seed",
+    "pixel_sigma": "--pixel-sigma",
+    "ess_threshold": "--ess-threshold",
+    "motion_std": "--motion-std",
+    "init_std": "--init-std",
+    "resampling": "--resample",
+}
+_SIMULATE_OPTIONS = {
+    "scene": "--scene",
+    "motion": "--motion",
+    "num_frames": "--frames",
+    "sigma_px": "--sigma",
+    "seed": "--seed",
+    "radius_m": "--radius-m",
+    "arc_rad": "--arc-rad",
+    "outlier_rate": "--outliers",
+    "drop_rate": "--drop",
+    "detection_image": "--detection-image",
+}
+_FROM_DLC_OPTIONS = {
+    "camera_files": "--camera",
+    "calibration": "--calibration",
+    "radius_m": "--radius-m",
+    "arc_rad": "--arc-rad",
+    "actions": "--actions",
+    "likelihood_threshold": "--likelihood-threshold",
+    "tail": "--tail",
+    "tip": "--tip",
+    "body": "--body",
+    "individual": "--individual",
+    "image_size": "--image-size",
+    "unit_m": "--unit-m",
+}
+
+
 def _cmd_track(args: argparse.Namespace) -> int:
     out = _output_path(args.output, args.sequence)
-    seq = contract.load_sequence(args.sequence)
+    seq = _load("sequence", args.sequence)
     track = _import("jaxneedle.api", "track", "track")
     kwargs: dict[str, Any] = {
         "model": args.model,
@@ -114,7 +223,7 @@ def _cmd_track(args: argparse.Namespace) -> int:
             )
     if args.resample is not None:
         kwargs["resampling"] = args.resample
-    result = track(seq, **kwargs)
+    result = _call(track, _TRACK_OPTIONS, seq, **kwargs)
     contract.save_result(out, result)
 
     frames = int(np.shape(result.pose)[0])
@@ -130,7 +239,7 @@ def _cmd_track(args: argparse.Namespace) -> int:
         "mean_ess": mean_ess,
     }
     line = (
-        f"track: {frames} frames, {ms_per_frame:.3f} ms/frame, "
+        f"track: {_count(frames, 'frame')}, {ms_per_frame:.3f} ms/frame, "
         f"mean ESS {mean_ess:.1f}/{int(result.num_particles)}"
     )
     if seq.gt_pose is not None:
@@ -183,8 +292,8 @@ def _track_warnings(counts: dict[str, int], frames: int, model: str) -> list[str
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
-    seq = contract.load_sequence(args.sequence)
-    result = contract.load_result(args.result)
+    seq = _load("sequence", args.sequence)
+    result = _load("result", args.result)
     if seq.gt_pose is None:
         raise ValueError(f"gt_pose: {args.sequence} has no ground truth, cannot evaluate")
     if result.pose.shape[0] != seq.gt_pose.shape[0]:
@@ -225,7 +334,8 @@ def _sequence_payload(command: str, out: Path, seq: contract.Sequence) -> tuple[
         "has_gt_pose": seq.gt_pose is not None,
     }
     line = (
-        f"{command}: wrote {out} ({seq.num_frames} frames, {seq.num_cameras} cameras, "
+        f"{command}: wrote {out} ({_count(seq.num_frames, 'frame')}, "
+        f"{_count(seq.num_cameras, 'camera')}, "
         f"{seq.num_body} body slots)"
     )
     return line, payload
@@ -252,7 +362,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     }
     optional = {"radius_m": args.radius_m, "arc_rad": args.arc_rad}
     kwargs.update({k: v for k, v in optional.items() if v is not None})
-    sim = simulate(**kwargs)
+    sim = _call(simulate, _SIMULATE_OPTIONS, **kwargs)
     seq = sim.sequence
     contract.save_sequence(out, seq)
     line, payload = _sequence_payload("simulate", out, contract.validate_sequence(seq))
@@ -263,7 +373,9 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 def _cmd_from_dlc(args: argparse.Namespace) -> int:
     out = _output_path(args.output, *args.camera, args.calibration, args.actions)
     sequence_from_dlc = _import("jaxneedle.dlc", "sequence_from_dlc", "from-dlc")
-    seq = sequence_from_dlc(
+    seq = _call(
+        sequence_from_dlc,
+        _FROM_DLC_OPTIONS,
         camera_files=list(args.camera),
         calibration=args.calibration,
         radius_m=args.radius_m,
@@ -294,9 +406,18 @@ def _summary_output(args: argparse.Namespace, command: str, out: Path, summary: 
     _emit(args, line, payload)
 
 
+def _out_folder(path: str) -> Path:
+    """``--out`` of the commands that write into a folder: an existing file is refused
+    before any work (mkdir would only say "File exists")."""
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out: {path} is a file, expected a folder (created if missing)")
+    return out
+
+
 def _cmd_demo(args: argparse.Namespace) -> int:
     run_demo = _import("jaxneedle.demo", "run_demo", "demo")
-    out = Path(args.out)
+    out = _out_folder(args.out)
     summary = run_demo(out, quick=args.quick, progress=not args.quiet)
     _summary_output(args, "demo", out, summary)
     return EXIT_OK
@@ -304,7 +425,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 def _cmd_reproduce(args: argparse.Namespace) -> int:
     reproduce = _import("jaxneedle.experiments", "reproduce", "reproduce")
-    out = Path(args.out)
+    out = _out_folder(args.out)
     overrides = {
         name: value
         for name, value in (
@@ -323,8 +444,9 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
 
 def _cmd_bench(args: argparse.Namespace) -> int:
     run_suite = _import("jaxneedle.bench", "run_suite", "bench")
-    out = Path(args.out)
-    summary = run_suite(out, quick=args.quick)
+    out = _out_folder(args.out)
+    # --quiet: the tables go only to the results folder (summary.md and the JSON)
+    summary = run_suite(out, quick=args.quick, stream=io.StringIO() if args.quiet else None)
     _summary_output(args, "bench", out, summary)
     return EXIT_OK
 
@@ -358,6 +480,7 @@ def _add_common(parser: argparse.ArgumentParser, *, top: bool) -> None:
     parser.add_argument(
         "--cache-dir",
         metavar="DIR",
+        type=_folder,
         default=default(None),
         help="folder of the compiled-filter cache of 'track', 'demo' and 'reproduce' "
         "(default: $JAXNEEDLE_CACHE_DIR, else ~/.cache/jaxneedle/xla)",
@@ -379,6 +502,12 @@ def _number(text: str, kind: type, ok: Callable[[Any], bool], expected: str) -> 
     if value is None or not ok(value):
         raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}")
     return value
+
+
+def _folder(text: str) -> str:
+    if not text.strip():
+        raise argparse.ArgumentTypeError("expected a folder path, got an empty string")
+    return text
 
 
 def _nonneg_int(text: str) -> int:
@@ -420,6 +549,7 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=_Formatter,
     )
     _add_common(parser, top=True)
+    parser.add_argument("--version", action="version", version=f"{PROG} {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
     def add(name: str, func: Callable[[argparse.Namespace], int], help_: str, example: str):
@@ -442,7 +572,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("sequence", metavar="SEQ.npz", help="sequence file (see README)")
     p.add_argument("-o", "--output", metavar="OUT.npz", required=True, help="result file")
-    p.add_argument("--model", default="2pt+em", help="observation model preset")
+    p.add_argument(
+        "--model",
+        default="2pt+em",
+        help=f"observation model preset: {', '.join(MODEL_NAMES)} (README: Python API)",
+    )
     p.add_argument("--particles", type=_pos_int, default=5000, help="number of particles")
     p.add_argument("--seed", type=int, default=0, help="random seed")
     p.add_argument(
@@ -691,9 +825,45 @@ def _enable_cache(args: argparse.Namespace) -> None:
         _warn(f"cache: cannot use {where} ({exc.strerror or exc}); compiling without a cache")
 
 
-def _fail(message: str, code: int = EXIT_USAGE) -> int:
+def _fail(message: str, code: int = EXIT_USAGE, debug: bool = False) -> int:
+    if debug:
+        traceback.print_exc()
     print(f"{PROG}: error: {_one_line(message)}", file=sys.stderr)
     return code
+
+
+class _Terminated(BaseException):
+    """SIGTERM or SIGHUP, raised in the main thread so that the command unwinds as on
+    Ctrl-C (an atomic write removes its temporary file)."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+def _raise_terminated(signum: int, _frame: Any) -> None:
+    raise _Terminated(signum)
+
+
+@contextlib.contextmanager
+def _termination_signals():
+    """SIGTERM and SIGHUP raise ``_Terminated`` while the command runs (what ``kill``,
+    ``timeout``, systemd and ``docker stop`` send; their default kills the process
+    before any cleanup).  Only in the main thread; the previous handlers come back."""
+    previous = {}
+    for name in ("SIGTERM", "SIGHUP"):
+        sig = getattr(signal, name, None)
+        if sig is None:
+            continue
+        try:
+            previous[sig] = signal.signal(sig, _raise_terminated)
+        except ValueError:  # not the main thread
+            break
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -703,9 +873,10 @@ def main(argv: Sequence[str] | None = None) -> int:
       argv: arguments without the program name; ``None`` means ``sys.argv[1:]``.
 
     Returns:
-      The exit status: 0 on success, 2 on bad input (one line on stderr), 1 on an
-      unexpected exception (one line, or the traceback with ``--debug``), 130 when
-      interrupted.  argparse usage errors and ``--help`` raise ``SystemExit`` (2 / 0).
+      The exit status: 0 on success, 2 on bad input (one line on stderr), 1 when out
+      of memory or on an unexpected exception (one line; ``--debug`` adds the
+      traceback), 130 when interrupted, 128 + the signal number on SIGTERM / SIGHUP.
+      argparse usage errors and ``--help`` raise ``SystemExit`` (2 / 0).
 
     Example:
       >>> main(["evaluate", "seq.npz", "out.npz"])  # doctest: +SKIP
@@ -713,27 +884,36 @@ def main(argv: Sequence[str] | None = None) -> int:
     """
     args = build_parser().parse_args(argv)
     try:
-        _enable_cache(args)
-        return int(args.func(args))
+        with _termination_signals():
+            _enable_cache(args)
+            return int(args.func(args))
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except _Terminated as exc:
+        print(f"{PROG}: terminated ({signal.Signals(exc.signum).name})", file=sys.stderr)
+        return 128 + exc.signum
+    except MemoryError as exc:
+        return _fail(
+            f"out of memory{f' ({exc})' if str(exc) else ''}: ask for less (fewer frames, "
+            "particles or sequences, or no --render)",
+            EXIT_INTERNAL,
+            args.debug,
+        )
     except (ValueError, FileNotFoundError, OSError, KeyError, ImportError) as exc:
-        if args.debug:
-            raise
         if isinstance(exc, KeyError) and exc.args:
             message = f"missing key {exc.args[0]!r}"
         elif isinstance(exc, OSError) and exc.filename is not None and exc.strerror:
             message = f"{exc.filename}: {exc.strerror}"
         else:
             message = str(exc) or type(exc).__name__
-        return _fail(message)
-    except Exception as exc:  # a bug: still one line, unless --debug asks for the traceback
-        if args.debug:
-            raise
+        return _fail(message, EXIT_USAGE, args.debug)
+    except Exception as exc:  # a bug: still one line; --debug adds the traceback
         return _fail(
-            f"internal error: {type(exc).__name__}: {exc} (rerun with --debug for the traceback)",
+            f"internal error: {type(exc).__name__}: {exc}"
+            + ("" if args.debug else " (rerun with --debug for the traceback)"),
             EXIT_INTERNAL,
+            args.debug,
         )
 
 

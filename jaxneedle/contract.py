@@ -331,6 +331,35 @@ def _check_extrinsics(T: np.ndarray) -> None:
 # --------------------------------------------------------------------------------------
 
 
+#: The per-frame fields (leading axis T).
+_PER_FRAME_KEYS = (*DETECTION_KEYS, "actions", "gt_pose", "detection_image")
+
+
+def _check_frame_counts(seq: Sequence) -> None:
+    """All per-frame fields must have the same T.  When they do not, the message names
+    the field(s) that disagree with the rest (the count most fields have), not whichever
+    field happens to be checked after the first."""
+    counts: dict[str, int] = {}
+    for key in _PER_FRAME_KEYS:
+        value = getattr(seq, key)
+        if value is None:
+            continue
+        shape = np.shape(value)
+        if len(shape) >= 1:
+            counts[key] = int(shape[0])
+    values = list(counts.values())
+    if len(set(values)) <= 1:
+        return
+    # the most common count; a tie goes to the count of the earliest field
+    common = max(values, key=lambda n: (values.count(n), -values.index(n)))
+    odd = [key for key, n in counts.items() if n != common]
+    agree = [key for key, n in counts.items() if n == common]
+    raise ContractError(
+        f"{odd[0]}: expected T={common} frames (as {', '.join(agree)}), got "
+        f"{counts[odd[0]]}" + (f"; also {', '.join(odd[1:])}" if len(odd) > 1 else "")
+    )
+
+
 def validate_sequence(seq: Sequence) -> Sequence:
     """Validates every field of a sequence and returns a normalised copy.
 
@@ -385,6 +414,8 @@ def validate_sequence(seq: Sequence) -> Sequence:
     needle_arc = _scalar("needle_arc", seq.needle_arc)
     if not 0.0 < needle_arc < 2.0 * np.pi:
         raise ContractError(f"needle_arc: expected a value in (0, 2 pi) radians, got {needle_arc}")
+
+    _check_frame_counts(seq)
 
     def at_least_one_frame() -> None:
         if dims["T"] < 1:

@@ -33,7 +33,13 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
-from jaxneedle.contract import ContractError, Sequence, _read_npz, validate_sequence
+from jaxneedle.contract import (
+    ContractError,
+    Sequence,
+    _check_extrinsics,
+    _read_npz,
+    validate_sequence,
+)
 
 __all__ = [
     "CameraCalibration",
@@ -105,6 +111,8 @@ def read_dlc(path: str | os.PathLike, *, individual: str | None = None) -> DlcTa
       ((250, 5, 2), ('tail', 'b1', 'b2', 'b3', 'tip'))
     """
     path = os.fspath(path)
+    if os.path.isdir(path):
+        raise ValueError(f"{path}: is a folder, expected a DeepLabCut .csv or .h5 file")
     if not os.path.isfile(path):
         raise FileNotFoundError(f"{path}: no such DeepLabCut file")
     if path.lower().endswith((".h5", ".hdf5", ".hdf")):
@@ -284,6 +292,14 @@ def _table_from_columns(
         likelihood[:, p] = values[:, parts[name]["likelihood"]]
     if np.any(np.isinf(xy)) or np.any(np.isinf(likelihood)):
         raise ValueError(f"{path}: infinite x / y / likelihood values")
+    # A likelihood outside [0, 1] is not a DeepLabCut confidence (a shifted column?).
+    bad = np.argwhere(~((likelihood >= 0.0) & (likelihood <= 1.0)) & ~np.isnan(likelihood))
+    if bad.size:
+        t, p = bad[0]
+        raise ValueError(
+            f"{path}: body part {names[p]!r}, frame {t}: likelihood {likelihood[t, p]:g} "
+            f"is outside [0, 1] ({len(bad)} such values)"
+        )
     return DlcTable(scorers[0], names, xy, likelihood)
 
 
@@ -326,13 +342,13 @@ def read_calibration(
     * ``.json``: ``{"cameras": [{"K": 3x3, "T_cam_ref": 4x4 (optional, identity),
       "image_size": [w, h], "dist": [k1, k2, p1, p2, ...] (optional)}, ...]}``;
       ``distortion`` is accepted for ``dist``.
-    * ``.npz``: ``intrinsics`` (C, 3, 3), ``extrinsics`` (C, 4, 4), ``image_size``
-      (C, 2) and optionally ``distortion`` (C, k).
+    * ``.npz``: ``intrinsics`` (C, 3, 3), ``extrinsics`` (C, 4, 4), and optionally
+      ``image_size`` (C, 2) and ``distortion`` (C, k).
 
     Args:
       path: calibration file.
-      image_size: ``(width, height)`` px for files that do not store it (all cameras);
-        the file's value wins when present.
+      image_size: ``(width, height)`` px for files that do not store it (all cameras).
+        For a file that stores it, it must agree (a mismatch is an error).
       unit_m: metres per length unit of the file's translations (``1e-3`` when ``T``
         is in millimetres, as with a checkerboard measured in mm).
 
@@ -366,24 +382,35 @@ def read_calibration(
     extrinsics = np.stack([_check_t(path, f"camera {c}: extrinsics", t) for c, t in enumerate(ts)])
     extrinsics[:, :3, 3] *= unit_m
     size_rows = []
+    given = None if image_size is None else _check_size(path, "image_size argument", image_size)
     for c, size in enumerate(sizes):
         if size is None:
-            if image_size is None:
+            if given is None:
                 raise ValueError(
                     f"{path}: camera {c}: no image size (expected image_width/image_height "
                     "or image_size); pass image_size=(width, height) (CLI: --image-size W H)"
                 )
-            size = image_size
-        size_rows.append(_check_size(path, f"camera {c}: image_size", size))
+            size = given
+        row = _check_size(path, f"camera {c}: image_size", size)
+        if given is not None and not np.array_equal(row, given):
+            raise ValueError(
+                f"{path}: camera {c}: the file's image size {row.tolist()} differs from the "
+                f"given image_size {given.tolist()} (CLI: --image-size); drop one of them"
+            )
+        size_rows.append(row)
     distortion = np.zeros((num_cameras, 14), dtype=np.float64)
     for c, dist in enumerate(dists):
         if dist is None:
             continue
         d = np.asarray(dist, dtype=np.float64).ravel()
-        if d.size not in (0, 4, 5, 8, 12, 14) or not np.all(np.isfinite(d)):
+        if d.size not in (0, 4, 5, 8, 12, 14):
             raise ValueError(
-                f"{path}: camera {c}: distortion: expected 4, 5, 8, 12 or 14 finite "
-                f"coefficients, got {d.size}"
+                f"{path}: camera {c}: distortion: expected 4, 5, 8, 12 or 14 coefficients, "
+                f"got {d.size}"
+            )
+        if not np.all(np.isfinite(d)):
+            raise ValueError(
+                f"{path}: camera {c}: distortion: expected finite coefficients, got {d.tolist()}"
             )
         distortion[c, : d.size] = d
     return CameraCalibration(intrinsics, extrinsics, np.stack(size_rows), distortion)
@@ -524,15 +551,16 @@ def _calibration_npz(path: str):
         if key == "path":
             raise ValueError(f"calibration {problem}") from None  # problem names the file
         raise ValueError(f"{path}: {key}: expected a numeric array; {problem}") from None
-    missing = [k for k in _NPZ_CALIBRATION_KEYS[:3] if k not in data]
+    missing = [k for k in _NPZ_CALIBRATION_KEYS[:2] if k not in data]
     if missing:
         raise ValueError(
             f"{path}: missing key(s) {missing}, expected intrinsics (C,3,3), extrinsics (C,4,4), "
-            "image_size (C,2) and optionally distortion (C,k)"
+            "and optionally image_size (C,2) and distortion (C,k)"
         )
     ks = _as_float(path, "intrinsics", data["intrinsics"])
     ts = _as_float(path, "extrinsics", data["extrinsics"])
-    sizes = _as_float(path, "image_size", data["image_size"])
+    stored = "image_size" in data
+    sizes = _as_float(path, "image_size", data["image_size"]) if stored else np.zeros((len(ks), 2))
     dist = _as_float(path, "distortion", data["distortion"]) if "distortion" in data else None
     if ks.ndim != 3 or ts.ndim != 3 or sizes.ndim != 2:
         raise ValueError(
@@ -554,7 +582,7 @@ def _calibration_npz(path: str):
         )
     else:
         dists = list(dist.reshape(num_cameras, -1))
-    return list(ks), list(ts), list(sizes), dists
+    return list(ks), list(ts), list(sizes) if stored else [None] * num_cameras, dists
 
 
 def _as_float(path: str, name: str, value) -> np.ndarray:
@@ -566,8 +594,10 @@ def _as_float(path: str, name: str, value) -> np.ndarray:
 
 def _check_k(path: str, name: str, k) -> np.ndarray:
     k = np.asarray(k, dtype=np.float64)
-    if k.shape != (3, 3) or not np.all(np.isfinite(k)):
-        raise ValueError(f"{path}: {name}: expected a finite 3x3 matrix, got shape {k.shape}")
+    if k.shape != (3, 3):
+        raise ValueError(f"{path}: {name}: expected a 3x3 matrix, got shape {k.shape}")
+    if not np.all(np.isfinite(k)):
+        raise ValueError(f"{path}: {name}: expected finite entries, got {k.tolist()}")
     if not np.allclose(k[2], [0.0, 0.0, 1.0]) or k[0, 0] <= 0 or k[1, 1] <= 0 or k[1, 0] != 0:
         raise ValueError(
             f"{path}: {name}: expected [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0, "
@@ -577,21 +607,21 @@ def _check_k(path: str, name: str, k) -> np.ndarray:
 
 
 def _check_t(path: str, name: str, t) -> np.ndarray:
+    """A 4x4 (or 3x4) rigid transform, checked as the sequence contract checks
+    ``extrinsics`` (same tolerances), so that a calibration that passes here also
+    passes when its sequence is validated."""
     t = np.array(t, dtype=np.float64)
     if t.shape == (3, 4):
         t = np.vstack([t, [0.0, 0.0, 0.0, 1.0]])
-    if t.shape != (4, 4) or not np.all(np.isfinite(t)):
-        raise ValueError(f"{path}: {name}: expected a finite 4x4 matrix, got shape {t.shape}")
-    rot = t[:3, :3]
-    if (
-        not np.allclose(t[3], [0.0, 0.0, 0.0, 1.0])
-        or not np.allclose(rot.T @ rot, np.eye(3), atol=1e-6)
-        or np.linalg.det(rot) < 0
-    ):
-        raise ValueError(
-            f"{path}: {name}: expected a rigid transform [[R, t], [0, 0, 0, 1]] with R a "
-            "rotation matrix"
-        )
+    if t.shape != (4, 4):
+        raise ValueError(f"{path}: {name}: expected a 4x4 matrix, got shape {t.shape}")
+    if not np.all(np.isfinite(t)):
+        raise ValueError(f"{path}: {name}: expected finite entries, got {t.tolist()}")
+    try:
+        _check_extrinsics(t[None])
+    except ContractError as err:
+        problem = str(err).partition("camera 0: ")[2]
+        raise ValueError(f"{path}: {name}: {problem}") from None
     return t
 
 

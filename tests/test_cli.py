@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import re
@@ -250,9 +251,12 @@ def test_keyboard_interrupt(tmp_path, capsys, monkeypatch):
     assert err.splitlines() == ["jaxneedle: interrupted"]
 
 
-def test_debug_shows_the_exception(tmp_path):
-    with pytest.raises(contract.ContractError, match=r"^path: no such file"):
-        cli.main(["--debug", "evaluate", str(tmp_path / "a.npz"), str(tmp_path / "b.npz")])
+def test_debug_adds_the_traceback_and_keeps_the_exit_status(tmp_path, capsys):
+    code, out, err = run(["--debug", "evaluate", tmp_path / "a.npz", tmp_path / "b.npz"], capsys)
+    assert code == 2 and out == ""
+    assert "Traceback (most recent call last)" in err
+    assert "ContractError: path: no such file" in err
+    assert err.splitlines()[-1].startswith("jaxneedle: error: path: no such file")
 
 
 def test_an_unexpected_exception_is_one_line_unless_debug(tmp_path, capsys, monkeypatch):
@@ -266,8 +270,78 @@ def test_an_unexpected_exception_is_one_line_unless_debug(tmp_path, capsys, monk
         "jaxneedle: error: internal error: RuntimeError: something broke "
         "(rerun with --debug for the traceback)"
     ]
-    with pytest.raises(RuntimeError, match="something"):
-        cli.main(["demo", "--out", str(tmp_path), "--debug"])
+    code, out, err = run(["demo", "--out", tmp_path, "--debug"], capsys)
+    assert code == 1
+    assert "Traceback" in err and 'raise RuntimeError("something' in err
+    assert err.splitlines()[-1] == "jaxneedle: error: internal error: RuntimeError: something broke"
+
+
+def test_out_of_memory_is_a_plain_message(tmp_path, capsys, monkeypatch):
+    def too_big(*args, **kwargs):
+        raise MemoryError("Unable to allocate 1.13 TiB")
+
+    monkeypatch.setitem(sys.modules, "jaxneedle.demo", types.SimpleNamespace(run_demo=too_big))
+    code, out, err = run(["demo", "--out", tmp_path], capsys)
+    assert code == 1 and out == ""
+    assert err.splitlines() == [
+        "jaxneedle: error: out of memory (Unable to allocate 1.13 TiB): ask for less "
+        "(fewer frames, particles or sequences, or no --render)"
+    ]
+
+
+@pytest.mark.parametrize("signame", ["SIGTERM", "SIGHUP"])
+def test_termination_signal_during_a_write_leaves_no_partial_file(
+    tmp_path, capsys, monkeypatch, signame
+):
+    """``kill`` / ``timeout`` / ``docker stop`` send SIGTERM: the command unwinds as on
+    Ctrl-C, the atomic write removes its temporary file, the old file stays intact."""
+    import os
+    import signal
+
+    target = tmp_path / "out.bin"
+    target.write_bytes(b"old")
+    sig = getattr(signal, signame)
+
+    def write(handle):
+        handle.write(b"x" * 100_000)
+        handle.flush()
+        os.kill(os.getpid(), sig)
+
+    def demo(*args, **kwargs):
+        contract.write_atomic(target, write)
+
+    before = signal.getsignal(sig)
+    monkeypatch.setitem(sys.modules, "jaxneedle.demo", types.SimpleNamespace(run_demo=demo))
+    code, out, err = run(["demo", "--out", tmp_path], capsys)
+    assert code == 128 + sig and out == ""
+    assert err.splitlines() == [f"jaxneedle: terminated ({signame})"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.bin"]
+    assert target.read_bytes() == b"old"
+    assert signal.getsignal(sig) is before  # the previous handler is back
+
+
+def test_empty_cache_dir_is_a_usage_error(capsys):
+    with pytest.raises(SystemExit) as info:
+        cli.main(["--cache-dir", "", "evaluate", "a.npz", "b.npz"])
+    assert info.value.code == 2
+    assert "--cache-dir: expected a folder path, got an empty string" in capsys.readouterr().err
+
+
+def test_contract_errors_name_the_file_and_spot_swapped_arguments(files, capsys):
+    code, _, err = run(["evaluate", files.out, files.seq], capsys)
+    assert_one_line_error(
+        code,
+        err,
+        f"{files.out}: intrinsics: missing required key",
+        "(this file holds a result, not a sequence)",
+    )
+    code, _, err = run(["evaluate", files.seq, files.seq], capsys)
+    assert_one_line_error(
+        code,
+        err,
+        f"{files.seq}: pose: missing required key",
+        "(this file holds a sequence, not a result)",
+    )
 
 
 def test_usage_errors_exit_2(capsys):
@@ -584,7 +658,9 @@ def test_directory_commands_wiring(tmp_path, capsys, monkeypatch, command, modul
     monkeypatch.setitem(sys.modules, module, types.SimpleNamespace(**{func: fake}))
     code, out, _ = run([command, "--out", tmp_path / "o", "--quick"], capsys)
     assert code == 0 and out == f"{command}: 1.25 mm\n"
-    expected = {"quick": True} if command == "bench" else {"quick": True, "progress": True}
+    expected = (
+        {"quick": True, "stream": None} if command == "bench" else {"quick": True, "progress": True}
+    )
     if command == "reproduce":  # the command line's cache, not reproduce's own
         expected["cache_dir"] = False
     assert calls[-1] == (tmp_path / "o", expected)
@@ -597,6 +673,9 @@ def test_directory_commands_wiring(tmp_path, capsys, monkeypatch, command, modul
             "quick": False,
             "progress": False,
         }
+    else:  # --quiet: the tables are kept from stderr (they still go to the folder)
+        assert calls[-1][1]["quick"] is False
+        assert isinstance(calls[-1][1]["stream"], io.StringIO)
 
 
 @pytest.mark.slow
@@ -771,3 +850,46 @@ def test_an_unusable_cache_folder_is_a_warning(tmp_path, capsys, monkeypatch):
         "jaxneedle: warning: cache: cannot use /nope (Permission denied); "
         "compiling without a cache\n"
     )
+
+
+def test_library_errors_name_the_command_line_option(files, capsys):
+    """A bad value that argparse lets through is refused by the library, and the message
+    names the option the user typed (``--sigma``), not the Python argument
+    (``sigma_px``)."""
+    out = files.dir / "sim.npz"
+    code, _, err = run(["simulate", "-o", out, "--sigma", "-1"], capsys)
+    assert_one_line_error(code, err, "jaxneedle: error: --sigma: ")
+    assert "sigma_px" not in err and not out.exists()
+    code, _, err = run(["track", files.seq, "-o", out, "--pixel-sigma", "-1"], capsys)
+    assert_one_line_error(code, err, "jaxneedle: error: --pixel-sigma: ")
+    assert not out.exists()
+
+
+def test_track_help_lists_every_model_and_version_prints(capsys):
+    import jaxneedle
+    from jaxneedle.observations import presets
+
+    assert cli.MODEL_NAMES == tuple(presets.PRESETS)
+    with pytest.raises(SystemExit) as info:
+        cli.main(["track", "--help"])
+    assert info.value.code == 0
+    help_text = " ".join(capsys.readouterr().out.split())
+    assert ", ".join(cli.MODEL_NAMES) in help_text
+    with pytest.raises(SystemExit) as info:
+        cli.main(["--version"])
+    assert info.value.code == 0
+    assert capsys.readouterr().out.strip() == f"jaxneedle {jaxneedle.__version__}"
+
+
+@pytest.mark.parametrize("command, module, func", DIRECTORY_COMMANDS)
+def test_directory_commands_refuse_a_file_as_out(
+    tmp_path, capsys, monkeypatch, command, module, func
+):
+    def fake(out_dir, **kwargs):
+        raise AssertionError("must not run")
+
+    monkeypatch.setitem(sys.modules, module, types.SimpleNamespace(**{func: fake}))
+    afile = tmp_path / "afile"
+    afile.write_text("x")
+    code, _, err = run([command, "--out", afile, "--quick"], capsys)
+    assert_one_line_error(code, err, f"--out: {afile} is a file, expected a folder")

@@ -430,6 +430,20 @@ def test_each_corruption_case_once(kind, key):
             validate_sequence(bad)
 
 
+@pytest.mark.parametrize(
+    "key", ["tail", "tail_valid", "tip", "tip_valid", "body", "body_valid", "actions", "gt_pose"]
+)
+@pytest.mark.parametrize("frames", [3, 12])
+def test_a_field_with_another_frame_count_is_the_one_named(key, frames):
+    """T comes from what most per-frame fields say: a short (or long) ``tail`` is named,
+    not the ``tail_valid`` checked after it."""
+    value = np.asarray(getattr(_BASE, key))
+    assert value.shape[0] not in (3, 12)
+    cut = np.resize(value, (frames, *value.shape[1:]))
+    with pytest.raises(ContractError, match=rf"^{key}: expected T={value.shape[0]} frames"):
+        validate_sequence(_set(_BASE, key, cut))
+
+
 # --------------------------------------------------------------------------------------
 # Sequence files
 # --------------------------------------------------------------------------------------

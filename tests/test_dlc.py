@@ -103,6 +103,25 @@ def test_read_csv_roundtrip(tmp_path):
     _nan_equal(table.likelihood, lik)
 
 
+def test_read_dlc_refuses_likelihoods_outside_unit_interval_and_folders(tmp_path):
+    rng = np.random.default_rng(4)
+    xy, lik = _random_table(rng, nan_fraction=0.0)
+    lik[[0, 1], [0, 1]] = 1.0, 0.0  # the ends of [0, 1] are fine
+    write_dlc_csv(tmp_path / "ok.csv", xy, lik)
+    read_dlc(tmp_path / "ok.csv")
+    lik[7, 2] = 5.0  # e.g. a shifted column
+    lik[9, 3] = -0.5
+    write_dlc_csv(tmp_path / "bad.csv", xy, lik)
+    with pytest.raises(
+        ValueError,
+        match=rf"bad\.csv: body part '{PARTS[2]}', frame 7: "
+        r"likelihood 5 is outside \[0, 1\] \(2 such values\)",
+    ):
+        read_dlc(tmp_path / "bad.csv")
+    with pytest.raises(ValueError, match="is a folder, expected a DeepLabCut .csv or .h5 file"):
+        read_dlc(tmp_path)
+
+
 def test_read_csv_written_by_pandas(tmp_path):
     pd = pytest.importorskip("pandas")
     rng = np.random.default_rng(1)
@@ -302,7 +321,7 @@ def test_calibration_errors(tmp_path):
     not_rigid.write_text(
         json.dumps({"cameras": [{"K": K0.tolist(), "T_cam_ref": t.tolist(), "image_size": [4, 4]}]})
     )
-    with pytest.raises(ValueError, match="rigid transform"):
+    with pytest.raises(ValueError, match=r"scaled\.json: camera 0: extrinsics: .*not orthonormal"):
         load_calibration(not_rigid)
     missing = tmp_path / "missing.npz"
     np.savez(missing, intrinsics=K0[None])
@@ -317,6 +336,53 @@ def test_calibration_errors(tmp_path):
     with pytest.raises(ValueError, match="unknown calibration format"):
         (tmp_path / "cal.txt").write_text("x")
         load_calibration(tmp_path / "cal.txt")
+
+
+def test_calibration_checks_match_the_contract_and_name_the_problem(tmp_path):
+    """A rotation 3e-6 off orthonormal fails here, as the sequence contract would fail it
+    later (same tolerance), with the file's name and the size of the error; non-finite
+    values are called non-finite, not a wrong shape."""
+    t = np.eye(4)
+    t[:3, :3] += 3e-6 * np.eye(3)
+    off = tmp_path / "off.json"
+    off.write_text(
+        json.dumps({"cameras": [{"K": K0.tolist(), "T_cam_ref": t.tolist(), "image_size": [4, 4]}]})
+    )
+    with pytest.raises(ValueError, match=r"off\.json: camera 0: extrinsics: .*= 6e-06 > 1e-06"):
+        load_calibration(off)
+    k = K0.copy()
+    k[0, 2] = np.nan
+    nan_k = tmp_path / "nan_k.npz"
+    np.savez(nan_k, intrinsics=k[None], extrinsics=np.eye(4)[None], image_size=[[4, 4]])
+    with pytest.raises(ValueError, match=r"nan_k\.npz: camera 0: K: expected finite entries"):
+        load_calibration(nan_k)
+    nan_d = tmp_path / "nan_d.npz"
+    np.savez(
+        nan_d,
+        intrinsics=K0[None],
+        extrinsics=np.eye(4)[None],
+        image_size=[[4, 4]],
+        distortion=[[0.1, np.nan, 0.0, 0.0, 0.0]],
+    )
+    with pytest.raises(ValueError, match="distortion: expected finite coefficients"):
+        read_calibration(nan_d)
+
+
+def test_npz_calibration_without_image_size_takes_the_given_one(tmp_path):
+    path = tmp_path / "nosize.npz"
+    np.savez(path, intrinsics=np.stack([K0, K1]), extrinsics=np.stack(_rig()))
+    with pytest.raises(ValueError, match=r"camera 0: no image size.*--image-size"):
+        load_calibration(path)
+    _, _, size = load_calibration(path, image_size=(640, 480))
+    np.testing.assert_array_equal(size, [[640, 480], [640, 480]])
+    # a file that stores a size must agree with a given one
+    sized = tmp_path / "sized.npz"
+    np.savez(
+        sized, intrinsics=K0[None], extrinsics=np.eye(4)[None], image_size=np.array([[256, 240]])
+    )
+    np.testing.assert_array_equal(load_calibration(sized, image_size=(256, 240))[2], [[256, 240]])
+    with pytest.raises(ValueError, match=r"image size \[256, 240\] differs .*\[640, 480\]"):
+        load_calibration(sized, image_size=(640, 480))
 
 
 # ----------------------------------------------------------------------------------------
