@@ -100,7 +100,8 @@ class FilterConfig:
     inconsistent_ess_floor: float = 0.0
     #: Annealed update of a sharp frame (resample-move tempering, as in SMC samplers:
     #: Neal 2001, Del Moral et al. 2006): when a frame's one-shot update would leave an
-    #: ESS below this fraction of N, its likelihood is applied in up to
+    #: ESS below this fraction of N (and in any case below ``ANNEAL_MIN_ESS``), its
+    #: likelihood is applied in up to
     #: ``anneal_stages`` powers summing to 1, each the largest keeping half of N
     #: (``resampling.tempering_exponent``), with a resampling and the regularisation
     #: jitter (``jitter_scale``, 0.5 if that is 0) between them.  A broad prior (a few mm
@@ -548,9 +549,20 @@ def _anneals(config: FilterConfig) -> bool:
     return config.anneal_below > 0.0 and config.ess_threshold > 0.0
 
 
+#: The annealing threshold is at least this many effective particles: an ESS is never
+#: below 1, so ``anneal_below`` N alone (1 % of N) would never fire for N <= 100 (a
+#: 100-particle cloud met its first frame with an ESS of 1.0-1.3 and was flagged).
+ANNEAL_MIN_ESS = 3.0
+
+
+def anneal_threshold(config: FilterConfig) -> float:
+    """The ESS below which a frame's update is annealed (``FilterConfig.anneal_below``)."""
+    return max(config.anneal_below * config.num_particles, ANNEAL_MIN_ESS)
+
+
 def _needs_anneal(u: _Updated, config: FilterConfig) -> Array:
     """A frame whose one-shot update leaves too few effective particles."""
-    sharp = u.ess_full < config.anneal_below * config.num_particles
+    sharp = u.ess_full < anneal_threshold(config)
     return sharp & ~u.collapse & (u.num_obs > 0)
 
 

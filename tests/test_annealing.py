@@ -167,3 +167,19 @@ def test_gradients_flow_through_an_annealed_frame():
     g_fwd = float(jax.jit(lambda t: jax.jvp(lambda s: reported(s)[0], (t,), (1.0,))[1])(x))
     assert np.isfinite(g_rev) and g_rev != 0.0
     np.testing.assert_allclose(g_rev, g_fwd, rtol=1e-4, atol=1e-9)
+
+
+def test_a_small_cloud_anneals_its_first_frame_too():
+    """1 % of N is at most one particle for N <= 100, and an ESS is never below 1: the
+    threshold has a floor (``pf.ANNEAL_MIN_ESS``).  Before it, a 100-particle cloud met
+    the first frame of a clean sequence with an ESS of 1.0-1.3, and three seeds of four
+    flagged it inconsistent."""
+    cfg = api.make_options(2, "2pt+em", 100).config
+    assert pf.anneal_threshold(cfg) == pf.ANNEAL_MIN_ESS == 3.0
+    assert pf.anneal_threshold(api.make_options(2, "2pt+em", 5000).config) == 50.0
+    seq = simulate(num_frames=5, seed=1, num_body=1, include_init_pose=True).sequence
+    for seed in range(4):
+        r = jn.track(seq, num_particles=100, seed=seed)
+        assert r.status[0] & pf.STATUS_ANNEALED, r.status
+        assert not np.any(r.status & pf.STATUS_INCONSISTENT), r.status
+        assert r.ess[0] > 10.0

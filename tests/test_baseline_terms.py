@@ -92,6 +92,31 @@ def test_whitened_fit_error_is_chi_squared_with_five_dof(x64):
     assert float(cov_short[2, 2]) > 10.0 * float(cov_long[2, 2])
 
 
+def test_ep_features_stay_finite_for_a_wild_fit_on_clean_data():
+    """A clean simulated frame (paper scene, moving, seed 2, frame 6) whose camera-1 fit
+    has semi-axes of 1459 x 111 px: its covariance's float32 Cholesky gave NaN, so every
+    particle scored NaN (then -inf) and the frame's tail and tip were lost too.  Now that
+    camera is switched off, the features are finite, and the true pose has a finite
+    log-likelihood and gradient."""
+    import jaxneedle as jn
+    from jaxneedle import api
+
+    seq = jn.simulate(scene="paper", motion="moving", num_frames=7, seed=2).sequence
+    frame = jn.frame_at(jn.frames_from_sequence(seq), 6)
+    params = api.make_options(seq.num_cameras, "2pt+ep", 100).params.obs
+    feats = ep.prepare_ep(frame, params)
+    assert float(feats.params[1, 2]) > 1000.0  # the wild fit
+    assert int(feats.status[1]) == 0 and not bool(feats.ok[1])
+    assert np.all(np.isfinite(np.asarray(feats.whitening)))
+    assert np.all(np.isfinite(np.asarray(feats.log_norm)))
+    scene = jn.scene_from_sequence(seq)
+    pose = jnp.asarray(seq.gt_pose[6], jnp.float32)
+    ll, grad = jax.value_and_grad(lambda q: jn.frame_log_likelihood(q, frame, scene, "2pt+ep"))(
+        pose
+    )
+    assert np.isfinite(float(ll)) and np.all(np.isfinite(np.asarray(grad)))
+
+
 def test_fps_orders_body_points_from_the_tail_and_spaces_the_valid_ones():
     from jaxneedle.observations import fps
 

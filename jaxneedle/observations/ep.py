@@ -1,8 +1,9 @@
 """Ellipse-parameter observation (paper Sec. II-C-3): the ellipse fitted to the frame's
 detections, (centre, semi-axes, angle), against the particle's projected ellipse.
 
-The fit is done once per frame (``prepare_ep``); cameras whose fit is not an ellipse
-contribute nothing (status in the features).  A particle whose projection is not an
+The fit is done once per frame (``prepare_ep``); cameras whose fit is not an ellipse,
+or whose covariance below cannot be factored, contribute nothing (``ok`` and the fit
+status in the features).  A particle whose projection is not an
 ellipse (edge-on) gets ``NOT_ELLIPSE_LOG_LIKELIHOOD``.
 
 The residual's covariance is derived from the pixel noise, per frame and camera:
@@ -76,10 +77,14 @@ def prepare_ep(frame: Frame, params: ObsParams) -> EllipseFeatures:
 
     def one_camera(p, v, sigma):
         vec, status = _fit_vector(p, v)
-        ok = status == 0
         cov = fit_covariance(p, v, sigma, params.ep_std)
-        cov = jnp.where(ok, cov, jnp.diag(params.ep_std**2))
         chol = jnp.linalg.cholesky(0.5 * (cov + cov.T))
+        # A fit whose covariance has no float Cholesky factor (a wild fit on a short
+        # arc: semi-axes of 1e3 px, their std 4e5 px, condition number 8e12) carries no
+        # information and cannot be weighed: the camera is switched off, as for a fit
+        # that is not an ellipse (before, its NaN reached every particle).
+        ok = (status == 0) & jnp.all(jnp.isfinite(chol)) & jnp.all(jnp.isfinite(vec))
+        chol = jnp.where(ok, chol, jnp.diag(params.ep_std))
         whitening = jax.scipy.linalg.solve_triangular(chol, jnp.eye(5, dtype=cov.dtype), lower=True)
         log_norm = -jnp.sum(jnp.log(jnp.diagonal(chol))) - 2.5 * LOG_2PI
         return vec, whitening, log_norm, ok, status
