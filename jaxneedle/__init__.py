@@ -54,6 +54,10 @@ def __getattr__(name):  # shell modules load on first use (the core never import
     raise AttributeError(f"module 'jaxneedle' has no attribute {name!r}")
 
 
+def __dir__():  # the lazily loaded names too, for tab completion
+    return sorted(set(globals()) | set(_SHELL))
+
+
 __all__ = [
     "PAPER_MODELS",
     "PRESETS",

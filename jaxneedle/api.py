@@ -8,7 +8,7 @@ fixed-size chunks of frames, so sequences of different lengths reuse the executa
 
 from __future__ import annotations
 
-import functools
+import contextlib
 import math
 import os
 import time
@@ -128,6 +128,8 @@ def _pair(name: str, value, default) -> tuple[float, float]:
     if value is None:
         value = default
     try:
+        if isinstance(value, str | bytes) or any(isinstance(v, str | bytes) for v in value):
+            raise TypeError("text")
         pos, rot = (float(v) for v in value)
     except (TypeError, ValueError):
         raise ValueError(f"{name}: expected (position_m, rotation_rad), got {value!r}") from None
@@ -136,8 +138,20 @@ def _pair(name: str, value, default) -> tuple[float, float]:
     return pos, rot
 
 
+def _not_text(name: str, value) -> None:
+    """NumPy turns ``"1.0"`` into 1.0; a number given as text is refused instead."""
+    if isinstance(value, str | bytes) or (
+        isinstance(value, np.ndarray) and value.dtype.kind in "USO"
+    ):
+        raise ValueError(f"{name}: expected a number, got {value!r}")
+
+
 def _check_sigma(pixel_sigma, num_cameras: int) -> np.ndarray:
-    sigma = np.asarray(pixel_sigma, np.float64)
+    _not_text("pixel_sigma", pixel_sigma)
+    try:
+        sigma = np.asarray(pixel_sigma, np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f"pixel_sigma: expected numbers, got {pixel_sigma!r}") from None
     if sigma.ndim > 1 or (sigma.ndim == 1 and sigma.shape[0] != num_cameras):
         raise ValueError(
             f"pixel_sigma: expected a scalar or one value per camera ({num_cameras}), "
@@ -236,6 +250,7 @@ def make_options(
         reinit_after = DEFAULT_REINIT_AFTER if model.robust else 0
     reinit_after = _check_int("reinit_after", reinit_after, 0)
     nats = pf.FilterConfig.inconsistency_nats if model.robust else GAUSSIAN_INCONSISTENCY_NATS
+    _not_text("ess_threshold", ess_threshold)
     config = pf.FilterConfig(
         model=model,
         num_particles=num_particles,
@@ -349,6 +364,17 @@ def _pad_frames(frames: Frame, total: int) -> tuple[Frame, jnp.ndarray]:
 
     mask = jnp.arange(total) < t
     return jax.tree_util.tree_map(padded, frames), mask
+
+
+@contextlib.contextmanager
+def _naming_sequence(index: int):
+    """A ValueError about one sequence of a batch says which: ``sequences[2]: ...``."""
+    try:
+        yield
+    except contract.ContractError as err:
+        raise contract.ContractError(f"sequences[{index}]: {err}") from None
+    except ValueError as err:
+        raise ValueError(f"sequences[{index}]: {err}") from None
 
 
 def _load(sequence) -> Sequence:
@@ -496,7 +522,8 @@ def _compiled(state, frames, mask, scene, opts: Options):
 
 
 def compile_count() -> int:
-    """How many chunk executables ``track`` has compiled in this process."""
+    """How many chunk executables ``track`` and ``track_batch`` have compiled in this
+    process."""
     return len(_COMPILED)
 
 
@@ -532,6 +559,32 @@ def _run_batch_sharded_impl(states, frames, masks, scenes, params, config, mesh)
 _run_batch_sharded = jax.jit(_run_batch_sharded_impl, static_argnames=("config", "mesh"))
 
 
+def _compiled_batch(states, frames, masks, scenes, opts: Options, devices: list):
+    """Ahead-of-time compiled batch chunk runner, cached per (config, devices, shapes,
+    dtypes), as ``_compiled`` for ``track``: compiling apart from running lets every
+    chunk be timed, with no second run of a one-chunk batch."""
+    key = (
+        "batch",
+        opts.config,
+        tuple(devices),
+        _signature((states, frames, masks, scenes, opts.params)),
+    )
+    fn = _COMPILED.get(key)
+    if fn is None:
+        args = (states, frames, masks, scenes, opts.params)
+        if len(devices) > 1:
+            mesh = sharding.batch_mesh(devices)
+            exe = _run_batch_sharded.lower(*args, opts.config, mesh).compile()
+        else:
+            exe = _run_batch.lower(*args, opts.config).compile()
+
+        def fn(st, fr, m, sc, p, _exe=exe):
+            return _exe(st, fr, m, sc, p)
+
+        _COMPILED[key] = fn
+    return fn
+
+
 def track_batch(
     sequences,
     model: str | presets.ObservationModel = "2pt+em",
@@ -561,7 +614,15 @@ def track_batch(
     ``lax.cond`` is a select), the re-initialisation (``reinit_after`` > 0) only on the
     frames where some sequence has lost its track.
     """
-    seqs = [_load(s) for s in sequences]
+    if isinstance(sequences, Sequence | str | os.PathLike):
+        raise ValueError(
+            "sequences: expected a list of sequences (Sequence objects or .npz paths), got "
+            f"one {type(sequences).__name__}; pass [sequence]"
+        )
+    seqs = []
+    for b, s in enumerate(sequences):
+        with _naming_sequence(b):
+            seqs.append(_load(s))
     if not seqs:
         raise ValueError("sequences: expected at least one sequence, got none")
     num_cams = {s.num_cameras for s in seqs}
@@ -602,8 +663,9 @@ def track_batch(
     scenes, frames, masks, states = [], [], [], []
     for b, seq in enumerate(seqs):
         scene = scene_from_sequence(seq)
-        fr = frames_from_sequence(seq, needs_images)
-        prior = initial_prior(seq, scene, fr, opts)
+        with _naming_sequence(b):
+            fr = frames_from_sequence(seq, needs_images)
+            prior = initial_prior(seq, scene, fr, opts)
         states.append(pf.init(jax.random.key(opts.seed + b), prior, opts.config))
         fr_p, mask = _pad_frames(fr, total)
         scenes.append(scene)
@@ -615,37 +677,21 @@ def track_batch(
 
     states, frames, masks, scenes = stack(states), stack(frames), stack(masks), stack(scenes)
     states, frames, masks, scenes = sharding.shard_batch((states, frames, masks, scenes), devices)
-    if len(devices) > 1:
-        run_chunk = functools.partial(_run_batch_sharded, mesh=sharding.batch_mesh(devices))
-    else:
-        run_chunk = _run_batch
-    jax.block_until_ready(states)
     n_chunks = total // chunk_size
+    chunks = [
+        (jax.tree_util.tree_map(lambda a, sl=sl: a[:, sl], frames), masks[:, sl])
+        for sl in (slice(i * chunk_size, (i + 1) * chunk_size) for i in range(n_chunks))
+    ]
+    run_chunk = _compiled_batch(states, chunks[0][0], chunks[0][1], scenes, opts, devices)
+    jax.block_until_ready((states, chunks))
+    start = time.perf_counter()
     infos = []
-    start = None
-    for i in range(n_chunks):
-        sl = slice(i * chunk_size, (i + 1) * chunk_size)
-        fr = jax.tree_util.tree_map(lambda a, sl=sl: a[:, sl], frames)
-        states, info = run_chunk(states, fr, masks[:, sl], scenes, opts.params, opts.config)
-        if start is None:  # the first chunk compiles; time from its end
-            jax.block_until_ready(info)
-            start = time.perf_counter()
-            first_frames = chunk_size
+    for fr, m in chunks:
+        states, info = run_chunk(states, fr, m, scenes, opts.params)
         infos.append(info)
     jax.block_until_ready(infos)
-    elapsed = time.perf_counter() - start
-    timed_chunks = n_chunks - 1
-    if timed_chunks == 0:  # one chunk only: run it again, compiled, to time it
-        fr = jax.tree_util.tree_map(lambda a: a[:, :chunk_size], frames)
-        start = time.perf_counter()
-        jax.block_until_ready(
-            run_chunk(states, fr, masks[:, :chunk_size], scenes, opts.params, opts.config)
-        )
-        elapsed = time.perf_counter() - start
-        timed_chunks = 1
-    del first_frames
     real_frames = sum(s.num_frames for s in seqs)
-    seconds = elapsed / (timed_chunks * chunk_size) * total / max(real_frames, 1)
+    seconds = (time.perf_counter() - start) / max(real_frames, 1)
     infos = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs, axis=1), *infos)
     return [
         _result_from_infos(
@@ -991,14 +1037,41 @@ def frame_log_likelihood(
     respect to the pose, the scene (radius, intrinsics, ...) and the parameters.
 
     ``frame`` and ``scene`` are device-side NamedTuples (``frames_from_sequence`` /
-    ``frame_at`` / ``scene_from_sequence``).
+    ``frame_at`` / ``scene_from_sequence``); for ``nccs`` the frames must carry the
+    detection images (``frames_from_sequence(seq, needs_images=True)``).
+
+    Raises:
+      ValueError: a pose that is not (6,), a stacked sequence of frames instead of one,
+        camera counts that differ, an ``nccs`` frame without its image, or a
+        ``pixel_sigma`` that is not positive (checked where it is a concrete value).
     """
     from jaxneedle.geometry import so3
 
     model = presets.get_model(model)
     pose = jnp.asarray(pose)  # first: a list has no dtype of its own
     pose = pose.astype(jnp.result_type(pose.dtype, jnp.float32))  # integers: float32
+    if pose.shape != (6,):
+        raise ValueError(
+            f"pose: expected shape (6,) [b (m), axis-angle (rad)], got {tuple(pose.shape)}"
+        )
+    num_cameras = scene.intrinsics.shape[0]
+    if np.ndim(frame.tail_px) != 2:
+        raise ValueError(
+            "frame: expected one frame (tail_px (C, 2)), got tail_px of shape "
+            f"{tuple(np.shape(frame.tail_px))}; pick one with frame_at(frames, t)"
+        )
+    if np.shape(frame.tail_px)[0] != num_cameras:
+        raise ValueError(
+            f"frame: {np.shape(frame.tail_px)[0]} cameras, the scene has {num_cameras}"
+        )
+    if model.needs_images and np.shape(frame.image)[1:] == (1, 1):
+        raise ValueError(
+            "frame: the nccs model needs the detection images; build the frames with "
+            "frames_from_sequence(seq, needs_images=True)"
+        )
     if params is None:
-        params = default_obs_params(scene.intrinsics.shape[0], pixel_sigma, dtype=pose.dtype)
+        if not isinstance(pixel_sigma, jax.core.Tracer):
+            _check_sigma(pixel_sigma, num_cameras)
+        params = default_obs_params(num_cameras, pixel_sigma, dtype=pose.dtype)
     feats = presets.prepare(model, frame, scene, params)
     return presets.log_likelihood(model, pose[:3], so3.exp(pose[3:]), frame, feats, scene, params)

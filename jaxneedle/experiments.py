@@ -134,8 +134,8 @@ class ExperimentConfig:
       num_trials: seeded trials per cell (tracked together with ``track_batch``).
       num_frames: frames per sequence.
       burn_in: leading frames left out of every error figure.
-      chunk_size: frames per compiled chunk (a divisor of ``num_frames`` below it keeps
-        one executable per model and avoids ``track_batch``'s extra timing run).
+      chunk_size: frames per compiled chunk (a divisor of ``num_frames`` keeps one
+        executable per model, with no padded frames).
       scene: simulator scene.
       action_noise: the simulator's kinematic noise (position_m, rotation_rad) per frame.
       motion_std: the filter's motion noise (position_m, rotation_rad); None: library

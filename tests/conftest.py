@@ -248,6 +248,8 @@ def _enable_compilation_cache() -> None:
     cache = os.environ.get(
         "JAXNEEDLE_TEST_CACHE", os.path.join(tempfile.gettempdir(), "jaxneedle-xla-cache")
     )
+    if cache.strip().lower() in ("", "off", "0", "none"):  # every worker compiles afresh
+        return
     # Without a size limit JAX's cache takes no lock, and its writes are not atomic: a
     # worker reading an entry while another writes it could load a truncated one.  A
     # limit turns on its file lock (the ``filelock`` package, a dependency); without

@@ -463,11 +463,35 @@ def test_bad_options_rejected_before_tracing():
         ({"ess_threshold": 2.0}, "ess_threshold"),
         ({"seed": 2**32}, "seed"),  # jax.random.key keeps 32 bits: 2**32 would equal 0
         ({"seed": 2**63}, "seed"),
+        ({"pixel_sigma": "1.0"}, "pixel_sigma: expected a number"),  # NumPy would take it
+        ({"ess_threshold": "0.5"}, "ess_threshold: expected a number"),
+        ({"motion_std": ("1e-4", "1e-3")}, "motion_std"),
     ]:
         with pytest.raises(ValueError, match=field):
             jn.track(sim.sequence, **kwargs)
     with pytest.raises(ValueError, match=r"^seed: sequence b uses seed \+ b"):
         jn.track_batch([sim.sequence] * 2, seed=api.MAX_SEED, num_particles=16)
+
+
+def test_track_batch_errors_say_which_sequence():
+    good = simulate(scene="paper", num_frames=3, seed=0, include_init_pose=True).sequence
+    no_start = good._replace(
+        init_pose=None,
+        tail_valid=np.zeros_like(good.tail_valid),
+        tip_valid=np.zeros_like(good.tip_valid),
+        body_valid=np.zeros_like(good.body_valid),
+    )
+    with pytest.raises(
+        ValueError,
+        match=r"^sequences: expected a list of sequences .*"
+        r"got one Sequence; pass \[sequence\]",
+    ):
+        jn.track_batch(good, num_particles=16)
+    with pytest.raises(ValueError, match=r"^sequences\[2\]: init_pose: "):
+        jn.track_batch([good, good, no_start], num_particles=16)
+    bad = good._replace(needle_radius=-1.0)
+    with pytest.raises(contract.ContractError, match=r"^sequences\[1\]: needle_radius: "):
+        jn.track_batch([good, bad], num_particles=16)
 
 
 def test_frame_log_likelihood_takes_a_list_pose():
@@ -478,6 +502,34 @@ def test_frame_log_likelihood_takes_a_list_pose():
     from_list = float(jn.frame_log_likelihood(pose, frame, scene))
     from_array = float(jn.frame_log_likelihood(np.asarray(pose, np.float32), frame, scene))
     assert np.isfinite(from_list) and from_list == from_array
+
+
+def test_frame_log_likelihood_rejects_bad_input_with_the_field_named():
+    """Shapes and counts that the per-particle code would silently mis-read (a pose of 5
+    or 7 numbers gave -inf, the stacked frames a vmap error, an nccs frame without its
+    image 0.0), and a non-positive pixel_sigma (it gave -inf)."""
+    sim = simulate(scene="paper", num_frames=2, seed=0)
+    scene = api.scene_from_sequence(sim.sequence)
+    frames = api.frames_from_sequence(sim.sequence)
+    frame = api.frame_at(frames, 1)
+    pose = np.asarray(sim.sequence.gt_pose[1], np.float32)
+    for bad, match in [
+        ((np.zeros(5), frame, scene), r"^pose: expected shape \(6,\)"),
+        ((np.zeros(7), frame, scene), r"^pose: expected shape \(6,\)"),
+        ((pose, frames, scene), r"^frame: expected one frame .*frame_at"),
+        ((pose, frame, scene, "nccs"), r"^frame: the nccs model needs the detection images"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            jn.frame_log_likelihood(*bad)
+    for sigma in (0.0, -1.0, [1.0, 1.0, 1.0], "1"):
+        with pytest.raises(ValueError, match="^pixel_sigma: "):
+            jn.frame_log_likelihood(pose, frame, scene, pixel_sigma=sigma)
+    mono = scene._replace(intrinsics=scene.intrinsics[:1], extrinsics=scene.extrinsics[:1])
+    with pytest.raises(ValueError, match="^frame: 2 cameras, the scene has 1"):
+        jn.frame_log_likelihood(pose, frame, mono)
+    # under jax.grad the checks that need shapes only still run, and the value is unchanged
+    grad = jax.grad(lambda p: jn.frame_log_likelihood(p, frame, scene))(jnp.asarray(pose))
+    assert np.all(np.isfinite(np.asarray(grad)))
 
 
 def test_empty_info_matches_step_structure():

@@ -307,7 +307,12 @@ def test_cli_track_rejects_in_one_line_and_writes_nothing(
         assert code == 2
         lines = err.splitlines()
         assert len(lines) == 1 and lines[0].startswith("jaxneedle: error: "), err
-        _assert_clean_rejection(lines[0][len("jaxneedle: error: ") :])
+        # the CLI names the file, then the key (contract messages start with the key)
+        message = lines[0][len("jaxneedle: error: ") :]
+        if not message.startswith("path: "):
+            assert message.startswith(f"{seq_path}: "), message
+            message = message[len(f"{seq_path}: ") :]
+        _assert_clean_rejection(message)
         assert "Traceback" not in err and stdout == ""
         assert not out.exists()
     assert sorted(p.name for p in d.iterdir()) == sorted(
@@ -318,14 +323,14 @@ def test_cli_track_rejects_in_one_line_and_writes_nothing(
 @pytest.mark.parametrize(
     "argv_tail, fragment",
     [
-        (["--model", "nope"], "model: expected one of"),
-        (["--pixel-sigma", "-1"], "pixel_sigma: expected finite values > 0"),
-        (["--pixel-sigma", "nan"], "pixel_sigma"),
-        (["--motion-std", "inf", "1e-3"], "motion_std: expected two finite values >= 0"),
-        (["--motion-std", "nan", "1e-3"], "motion_std"),
-        (["--init-std", "inf", "0.1"], "init_std"),
-        (["--ess-threshold", "1.5"], "ess_threshold: expected in [0, 1]"),
-        (["--seed", "-3"], "seed: expected an integer >= 0"),
+        (["--model", "nope"], "--model: expected one of"),
+        (["--pixel-sigma", "-1"], "--pixel-sigma: expected finite values > 0"),
+        (["--pixel-sigma", "nan"], "--pixel-sigma"),
+        (["--motion-std", "inf", "1e-3"], "--motion-std: expected two finite values >= 0"),
+        (["--motion-std", "nan", "1e-3"], "--motion-std"),
+        (["--init-std", "inf", "0.1"], "--init-std"),
+        (["--ess-threshold", "1.5"], "--ess-threshold: expected in [0, 1]"),
+        (["--seed", "-3"], "--seed: expected an integer >= 0"),
     ],
 )
 def test_cli_bad_track_options_fail_before_any_work(tmp_path, capsys, argv_tail, fragment):

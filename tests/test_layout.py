@@ -55,3 +55,10 @@ def test_the_core_never_imports_the_shell():
     )
     assert proc.returncode == 0, proc.stderr
     assert json.loads(proc.stdout.strip().splitlines()[-1]) == []
+
+
+def test_every_public_name_is_listed_by_dir():
+    """``dir(jaxneedle)`` (tab completion) includes the lazily loaded shell names."""
+    import jaxneedle
+
+    assert set(jaxneedle.__all__) <= set(dir(jaxneedle))

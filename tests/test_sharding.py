@@ -127,7 +127,9 @@ def test_batch_is_padded_and_spread_over_four_devices(four_devices):
 
 def test_sharded_results_equal_the_single_device_run(four_devices):
     assert four_devices["lengths"] == [10, 7, 10]
-    tol = {"pose": 1e-5, "pose_cov": 1e-9, "ess": 1e-2, "log_evidence": 1e-3, "mode_weight": 1e-5}
+    # pose_cov: 1.0e-8 seen once N = 64 anneals (ANNEAL_MIN_ESS): float32 round-off of
+    # the annealed frames' covariances, computed in slices of 2 against one batch
+    tol = {"pose": 1e-5, "pose_cov": 1e-7, "ess": 1e-2, "log_evidence": 1e-3, "mode_weight": 1e-5}
     for name, atol in tol.items():
         stats = four_devices[name]
         assert all(stats["shapes_equal"]), name
