@@ -249,6 +249,12 @@ def _enable_compilation_cache() -> None:
         "JAXNEEDLE_TEST_CACHE", os.path.join(tempfile.gettempdir(), "jaxneedle-xla-cache")
     )
     if cache.strip().lower() in ("", "off", "0", "none"):  # every worker compiles afresh
+        # The in-process CLI tests turn on the command line's own cache; keep it out of
+        # the home folder (jaxneedle.xla_cache.default_dir honours this variable first).
+        worker = os.environ.get("PYTEST_XDIST_WORKER", "main")
+        os.environ.setdefault(
+            "JAXNEEDLE_CACHE_DIR", os.path.join(tempfile.gettempdir(), f"jaxneedle-cli-{worker}")
+        )
         return
     # Without a size limit JAX's cache takes no lock, and its writes are not atomic: a
     # worker reading an entry while another writes it could load a truncated one.  A
