@@ -678,16 +678,17 @@ def track_batch(
     states, frames, masks, scenes = stack(states), stack(frames), stack(masks), stack(scenes)
     states, frames, masks, scenes = sharding.shard_batch((states, frames, masks, scenes), devices)
     n_chunks = total // chunk_size
-    chunks = [
-        (jax.tree_util.tree_map(lambda a, sl=sl: a[:, sl], frames), masks[:, sl])
-        for sl in (slice(i * chunk_size, (i + 1) * chunk_size) for i in range(n_chunks))
-    ]
-    run_chunk = _compiled_batch(states, chunks[0][0], chunks[0][1], scenes, opts, devices)
-    jax.block_until_ready((states, chunks))
+
+    def chunk(i):  # sliced when needed: detection images make the frames large
+        sl = slice(i * chunk_size, (i + 1) * chunk_size)
+        return jax.tree_util.tree_map(lambda a: a[:, sl], frames), masks[:, sl]
+
+    run_chunk = _compiled_batch(states, *chunk(0), scenes, opts, devices)
+    jax.block_until_ready(states)
     start = time.perf_counter()
     infos = []
-    for fr, m in chunks:
-        states, info = run_chunk(states, fr, m, scenes, opts.params)
+    for i in range(n_chunks):
+        states, info = run_chunk(states, *chunk(i), scenes, opts.params)
         infos.append(info)
     jax.block_until_ready(infos)
     real_frames = sum(s.num_frames for s in seqs)
