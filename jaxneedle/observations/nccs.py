@@ -221,7 +221,7 @@ def ncc_closed_form(
     samples = bilinear_from_corners(feats.corners[c], centers_px + r)  # (S, 3)
     # A splat behind the camera: its samples dropped, and moved far away for the pair
     # terms.  Per splat on scalars: a select on the (S, 2) array split the fused loop
-    # into one kernel per splat (2x slower).
+    # into one kernel per splat (1.5x slower for the whole term).
     far = jnp.asarray(-1e4, centers_px.dtype)
     front = [in_front[k] for k in range(s)]
     x = [jnp.where(front[k], centers_px[k, 0], far) for k in range(s)]
