@@ -344,7 +344,10 @@ def _check_frame_counts(seq: Sequence) -> None:
         value = getattr(seq, key)
         if value is None:
             continue
-        shape = np.shape(value)
+        try:
+            shape = np.shape(value)
+        except ValueError:  # ragged nested lists: the field's own check names it
+            continue
         if len(shape) >= 1:
             counts[key] = int(shape[0])
     values = list(counts.values())

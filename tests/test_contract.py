@@ -819,3 +819,12 @@ def test_result_file_with_wrong_shapes_or_types(tmp_path):
         load_result(tmp_path / "c.npz")
     with pytest.raises(ContractError, match=r"^path: no such file"):
         load_result(tmp_path / "missing.npz")
+
+
+def test_a_ragged_field_is_named_by_its_own_check():
+    """``np.shape`` of ragged nested lists raises; the frame-count check skips such a
+    field, and the field's conversion names it."""
+    value = np.asarray(_BASE.tail)
+    ragged = [value[0], value[1][:1]] + list(value[2:])
+    with pytest.raises(ContractError, match=r"^tail: cannot convert to an array"):
+        validate_sequence(_set(_BASE, "tail", ragged))
