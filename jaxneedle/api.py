@@ -507,18 +507,21 @@ def _signature(tree) -> tuple:
     return (treedef, tuple((np.shape(x), jnp.result_type(x)) for x in leaves))
 
 
+def _aot(key, lower):
+    """The executable ``lower().compile()`` for ``key``, compiled once per process
+    (``_COMPILED``): compiled apart from its first run, so that every run can be timed.
+    It takes the function's arguments without the static ones."""
+    exe = _COMPILED.get(key)
+    if exe is None:
+        exe = _COMPILED[key] = lower().compile()
+    return exe
+
+
 def _compiled(state, frames, mask, scene, opts: Options):
     """Ahead-of-time compiled chunk runner, cached per (config, shapes, dtypes)."""
-    key = (opts.config, _signature((state, frames, mask, scene, opts.params)))
-    fn = _COMPILED.get(key)
-    if fn is None:
-        exe = _run_chunk.lower(state, frames, mask, scene, opts.params, opts.config).compile()
-
-        def fn(s, f, m, sc, p, _exe=exe):
-            return _exe(s, f, m, sc, p)
-
-        _COMPILED[key] = fn
-    return fn
+    args = (state, frames, mask, scene, opts.params)
+    key = (opts.config, _signature(args))
+    return _aot(key, lambda: _run_chunk.lower(*args, opts.config))
 
 
 def compile_count() -> int:
@@ -561,28 +564,14 @@ _run_batch_sharded = jax.jit(_run_batch_sharded_impl, static_argnames=("config",
 
 def _compiled_batch(states, frames, masks, scenes, opts: Options, devices: list):
     """Ahead-of-time compiled batch chunk runner, cached per (config, devices, shapes,
-    dtypes), as ``_compiled`` for ``track``: compiling apart from running lets every
-    chunk be timed, with no second run of a one-chunk batch."""
-    key = (
-        "batch",
-        opts.config,
-        tuple(devices),
-        _signature((states, frames, masks, scenes, opts.params)),
-    )
-    fn = _COMPILED.get(key)
-    if fn is None:
-        args = (states, frames, masks, scenes, opts.params)
-        if len(devices) > 1:
-            mesh = sharding.batch_mesh(devices)
-            exe = _run_batch_sharded.lower(*args, opts.config, mesh).compile()
-        else:
-            exe = _run_batch.lower(*args, opts.config).compile()
-
-        def fn(st, fr, m, sc, p, _exe=exe):
-            return _exe(st, fr, m, sc, p)
-
-        _COMPILED[key] = fn
-    return fn
+    dtypes), as ``_compiled`` for ``track``: no second run of a one-chunk batch to time
+    it."""
+    args = (states, frames, masks, scenes, opts.params)
+    key = ("batch", opts.config, tuple(devices), _signature(args))
+    if len(devices) > 1:
+        mesh = sharding.batch_mesh(devices)
+        return _aot(key, lambda: _run_batch_sharded.lower(*args, opts.config, mesh))
+    return _aot(key, lambda: _run_batch.lower(*args, opts.config))
 
 
 def track_batch(

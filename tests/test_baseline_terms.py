@@ -323,6 +323,14 @@ def test_nccs_blur_matches_opencv_sepfilter(x64):
     np.testing.assert_allclose(np.asarray(feats.sum_d2), (image**2).sum(axis=(1, 2)), rtol=1e-5)
 
 
+def _render_splats_np(centers: np.ndarray, h: int, w: int, width: float) -> np.ndarray:
+    """The (h, w) splat image ``sum_k g(x - s_k)`` over the image's pixels, in float64
+    NumPy: the reference the closed form is tested against."""
+    ys, xs = np.mgrid[0:h, 0:w]
+    d2 = (xs[..., None] - centers[:, 0]) ** 2 + (ys[..., None] - centers[:, 1]) ** 2
+    return np.exp(-0.5 * d2 / width**2).sum(axis=-1)
+
+
 def test_nccs_closed_form_equals_the_ncc_of_the_rendered_image(x64):
     """The closed-form NCC (no per-particle image) against the NCC computed over the
     pixels of the explicitly rendered splat image, in float64 NumPy.  At integer splat
@@ -333,11 +341,9 @@ def test_nccs_closed_form_equals_the_ncc_of_the_rendered_image(x64):
 
     rng = np.random.default_rng(5)
     h, w, width = 48, 64, 1.5
-    ys, xs = np.mgrid[0:h, 0:w]
 
     def render_np(centers):
-        d2 = (xs[..., None] - centers[:, 0]) ** 2 + (ys[..., None] - centers[:, 1]) ** 2
-        return np.exp(-0.5 * d2 / width**2).sum(axis=-1)
+        return _render_splats_np(centers, h, w, width)
 
     integer = rng.integers(10, [w - 10, h - 10], size=(12, 2)).astype(float)
     # a detection image that resembles the splats: shifted ones, blobs elsewhere, noise
@@ -379,11 +385,9 @@ def test_nccs_closed_form_is_the_ncc_of_the_rendering_inside_the_image(x64):
 
     rng = np.random.default_rng(8)
     h, w, width = 48, 64, 1.5
-    ys, xs = np.mgrid[0:h, 0:w]
 
     def render_np(centers):
-        d2 = (xs[..., None] - centers[:, 0]) ** 2 + (ys[..., None] - centers[:, 1]) ** 2
-        return np.exp(-0.5 * d2 / width**2).sum(axis=-1)
+        return _render_splats_np(centers, h, w, width)
 
     t = np.linspace(0.0, 1.0, 16)
     # an arc of 16 splats about 1.6 px apart, from (-8, 30) into the image
