@@ -23,9 +23,10 @@ from jax.scipy.special import logsumexp
 from jaxneedle import estimate as estimate_lib
 from jaxneedle import motion, resampling
 from jaxneedle.chunked import vmap_in_chunks
-from jaxneedle.geometry import so3
+from jaxneedle.geometry import fastmath, so3
 from jaxneedle.observations import densities, fps, presets
 from jaxneedle.observations.params import ObsParams
+from jaxneedle.observations.view import needle_view
 from jaxneedle.types import Frame, Scene
 
 # Status bit flags of StepInfo.status.
@@ -41,6 +42,10 @@ STATUS_INCONSISTENT = 64
 #: The frame's likelihood was applied in stages (``FilterConfig.anneal_below``): the
 #: prediction was far broader than the detections (typically a broad prior at the start).
 STATUS_ANNEALED = 128
+#: ``robust`` models: every identified keypoint of the frame (tail and tip, at least two
+#: valid) is more likely an outlier than a detection of the predicted needle
+#: (``keypoints_unexplained``).  Such a frame is also flagged ``STATUS_INCONSISTENT``.
+STATUS_KEYPOINTS_UNEXPLAINED = 256
 
 #: Each status bit's name in reports (``status_counts``, the CLI's ``track`` summary).
 STATUS_NAMES: dict[int, str] = {
@@ -52,6 +57,7 @@ STATUS_NAMES: dict[int, str] = {
     STATUS_REINITIALISED: "reinitialised",
     STATUS_INCONSISTENT: "inconsistent",
     STATUS_ANNEALED: "annealed",
+    STATUS_KEYPOINTS_UNEXPLAINED: "keypoints_unexplained",
 }
 
 
@@ -90,6 +96,16 @@ class FilterConfig:
     #: a lost track (or a detector fault) goes far above.  Only the point and body terms
     #: have a reference: models with an ellipse, pose or nccs term never flag.
     inconsistency_nats: float = 8.0
+    #: Track-loss detection for outlier-robust models (``model.robust``): also flag a
+    #: frame (``STATUS_KEYPOINTS_UNEXPLAINED`` and ``STATUS_INCONSISTENT``) when every
+    #: valid tail and tip detection, at least two, is more likely an outlier than a
+    #: detection of the predicted needle (``keypoints_unexplained``).  The robust
+    #: mixture caps what one observation can cost, so a needle that moved in the
+    #: gripper (a regrasp) or a detector that swaps tail and tip could be explained as
+    #: "tail and tip are outliers" while the body points hold the frame's mean deficit
+    #: under ``inconsistency_nats``.  Outliers that strike one keypoint at a time do not
+    #: trip it.  No effect on non-robust models (their deficit is not capped).
+    keypoint_check: bool = True
     #: Tempered update of an inconsistent frame: on a frame flagged
     #: ``STATUS_INCONSISTENT``, the likelihood is raised to the largest power beta <= 1
     #: that keeps the ESS at least this fraction of the prediction's (adaptive tempering
@@ -348,6 +364,78 @@ def evidence_deficit(log_evidence: Array, reference: Array, num_observations: Ar
     return jnp.where(num_observations > 0, deficit, 0.0)
 
 
+def keypoints_unexplained(
+    positions: Array,
+    quats: Array,
+    log_weight: Array,
+    frame: Frame,
+    scene: Scene,
+    obs: ObsParams,
+    model: presets.ObservationModel,
+) -> Array:
+    """() bool: every valid identified keypoint (tail, tip), at least two of them, is
+    more likely an outlier than a detection of the weighted cloud's needle.
+
+    Keypoint by keypoint, the robust mixture's posterior predictive test:
+    ``(1 - p) sum_i w_i N(o; proj_i, sigma^2 I) < p / area`` (``p`` the outlier
+    probability, ``area`` the image's).  With ``p = 0.05`` and a sharp cloud the boundary
+    lies about 4.9 sigma from the predicted pixel.  The test reads ``log_weight``
+    normalised or not.
+    """
+    lw = resampling.normalize(log_weight)[0]
+    rotations = jax.vmap(so3.matrix_from_quat)(quats)
+
+    def pixel_logs(p, r):  # one particle: the Gaussian log-density of each keypoint
+        view = needle_view(p, r, scene)
+        out = []
+        for c in range(scene.intrinsics.shape[0]):
+            for name, pred in (("tail", view.tail_px), ("tip", view.tip_px)):
+                if not getattr(model, name):
+                    continue
+                obs_px = getattr(frame, f"{name}_px")
+                dx = obs_px[c, 0] - pred[c, 0]
+                dy = obs_px[c, 1] - pred[c, 1]
+                sigma = obs.sigma_px[c]
+                ll = -0.5 * (dx * dx + dy * dy) / sigma**2 - densities.LOG_2PI - 2 * jnp.log(sigma)
+                out.append(jnp.where(view.in_front[c], ll, -jnp.inf))
+        return out
+
+    logs = jax.vmap(pixel_logs)(positions, rotations)
+    log_area = jnp.log(scene.image_size[:, 0] * scene.image_size[:, 1])
+    counts = {}  # name -> (valid, outliers) over cameras
+    j = 0
+    for c in range(scene.intrinsics.shape[0]):
+        for name in ("tail", "tip"):
+            if not getattr(model, name):
+                continue
+            v = getattr(frame, f"{name}_valid")[c]
+            inlier = jnp.log1p(-obs.outlier_prob) + logsumexp(lw + resampling.sanitize(logs[j]))
+            outlier = v & ~(inlier >= jnp.log(obs.outlier_prob) - log_area[c])  # NaN: outlier
+            nv, no = counts.get(name, (0, 0))
+            counts[name] = (nv + v.astype(jnp.int32), no + outlier.astype(jnp.int32))
+            j += 1
+    if not counts:
+        return jnp.zeros((), bool)
+    num_valid = sum(nv for nv, _ in counts.values())
+    num_outlier = sum(no for _, no in counts.values())
+    flag = (num_valid >= 2) & (num_outlier == num_valid)
+    for nv, no in counts.values():
+        flag |= (nv >= 2) & (no == nv)
+    return flag
+
+
+#: The largest rotation (rad) between the old and the re-seeded cloud's best particles
+#: for a re-seed asked for by the keypoint test alone (``_reseed``): a regrasp turns the
+#: needle in the gripper by tenths of a radian, a tail/tip swap by about pi.
+KEYPOINT_RESEED_MAX_RAD = 0.5 * np.pi
+
+
+def _checks_keypoints(config: FilterConfig) -> bool:
+    """Whether the frame-level keypoint test (``FilterConfig.keypoint_check``) runs."""
+    m = config.model
+    return config.keypoint_check and m.robust and (m.tail or m.tip) and has_reference(m)
+
+
 def _reseed(
     key: Array,
     positions: Array,
@@ -360,6 +448,7 @@ def _reseed(
     params: FilterParams,
     config: FilterConfig,
     num_obs: Array,
+    keypoints_off: Array,
 ) -> tuple[Array, Array, Array, Array]:
     """Sensor resetting (Lenser & Veloso 2000): replace the lowest-weight particles by
     draws from ``prior_from_frame`` of this frame's detections, which share equally the
@@ -393,7 +482,10 @@ def _reseed(
     # cloud lost nor let a pose fitted to them take over: (1) the old cloud is lost under
     # the robust model too; (2) the best re-seeded particle explains the frame about as
     # well as a tracked needle does (clean frames: 0.5-2 nats per observation; here at
-    # most half the flag threshold); (3) the re-seeded cloud beats the old one.
+    # most half the flag threshold); (3) the re-seeded cloud beats the old one.  A frame
+    # flagged by the keypoint test (``keypoints_unexplained``, robust models) counts as
+    # lost for (1) when its old cloud left the keypoints unexplained, and is re-seeded
+    # only if the new particles explain them.
     rmodel = dataclasses.replace(config.model, robust=True)
     rref = reference_log_likelihood(frame, scene, params.obs, rmodel)
     old_rll, _ = particle_log_likelihoods(positions, quats, frame, scene, params.obs, rmodel)
@@ -405,12 +497,22 @@ def _reseed(
         new_rll = resampling.sanitize(new_rll)
     new_rev = logsumexp(new_rll) - jnp.log(n_new)
     thr = config.inconsistency_nats
-    accept = (
-        ok
-        & (evidence_deficit(old_rev, rref, num_obs) > thr)
-        & (evidence_deficit(jnp.max(new_rll), rref, num_obs) <= 0.5 * thr)
-        & (new_rev > old_rev)
-    )
+    old_lost = evidence_deficit(old_rev, rref, num_obs) > thr
+    new_explains = evidence_deficit(jnp.max(new_rll), rref, num_obs) <= 0.5 * thr
+    if _checks_keypoints(config):
+        # Flagged by the keypoint test alone, the old cloud still explains the body points:
+        # the needle moved in the gripper (a regrasp), or the detector mistakes the tail
+        # or the tip (a tail/tip swap is explained as well by the needle turned over).
+        # Only the first is re-seeded: the best re-seeded particle must lie within
+        # KEYPOINT_RESEED_MAX_RAD of the old cloud's best.
+        best_new = new_quat[fastmath.first_argmax(new_rll)]
+        best_old = quats[fastmath.first_argmax(joint_log_weight)]
+        near = so3.angle_between(best_new, best_old) <= KEYPOINT_RESEED_MAX_RAD
+        old_lost |= keypoints_off & near
+        new_explains &= ~keypoints_unexplained(
+            new_pos, new_quat, jnp.zeros_like(new_rll), frame, scene, params.obs, config.model
+        )
+    accept = ok & old_lost & new_explains & (new_rev > old_rev)
     idx = jnp.argsort(joint_log_weight)[:n_new]  # the lowest weights
     pos = positions.at[idx].set(new_pos)
     quat = quats.at[idx].set(new_quat)
@@ -428,6 +530,7 @@ def _consistency(
     lost_frames: Array,
     log_z: Array,
     num_obs: Array,
+    keypoints_off: Array,
     frame: Frame,
     scene: Scene,
     params: FilterParams,
@@ -435,15 +538,16 @@ def _consistency(
 ) -> tuple[Array, Array]:
     """The track-loss test: (updated consecutive-inconsistent counter, inconsistent).
 
-    ``log_z`` is the frame's log-evidence (-inf on a weight collapse).  Frames without
-    detections leave the counter as it is.
+    ``log_z`` is the frame's log-evidence (-inf on a weight collapse); ``keypoints_off``
+    the keypoint test's verdict (``keypoints_unexplained``; False where it does not
+    run).  Frames without detections leave the counter as it is.
     """
     lost_frames = jnp.asarray(lost_frames, jnp.int32)
     if not has_reference(config.model):
         return lost_frames, jnp.zeros((), bool)
     reference = reference_log_likelihood(frame, scene, params.obs, config.model)
     deficit = evidence_deficit(lax.stop_gradient(log_z), reference, num_obs)
-    inconsistent = (num_obs > 0) & (deficit > config.inconsistency_nats)
+    inconsistent = (num_obs > 0) & ((deficit > config.inconsistency_nats) | keypoints_off)
     lost_frames = jnp.where(inconsistent, lost_frames + 1, jnp.where(num_obs > 0, 0, lost_frames))
     return lost_frames, inconsistent
 
@@ -465,6 +569,7 @@ class _Updated(NamedTuple):
     num_obs: Array
     lost_frames: Array
     inconsistent: Array
+    keypoints_off: Array  # the keypoint test flagged the frame (``keypoints_unexplained``)
     reinit: Array
     annealed: Array
     key: Array  # the next state's key
@@ -493,8 +598,13 @@ def _update(
     collapse = ~jnp.isfinite(log_z)
     # normalised: joint - log_z, or on a collapse the (normalised) prediction weights
     lw = jnp.where(collapse, lw_prev, joint - jnp.where(collapse, 0.0, log_z))
+    keypoints_off = jnp.zeros((), bool)
+    if _checks_keypoints(config):  # under the prediction, as the evidence is
+        keypoints_off = keypoints_unexplained(
+            *lax.stop_gradient((positions, quats, lw_prev)), frame, scene, params.obs, config.model
+        )
     lost_frames, inconsistent = _consistency(
-        state.lost_frames, log_z, num_obs, frame, scene, params, config
+        state.lost_frames, log_z, num_obs, keypoints_off, frame, scene, params, config
     )
     ess_full = resampling.ess(lw)
     ess = ess_full
@@ -524,6 +634,7 @@ def _update(
         num_obs=num_obs,
         lost_frames=lost_frames,
         inconsistent=inconsistent,
+        keypoints_off=keypoints_off & inconsistent,
         reinit=jnp.zeros((), bool),
         annealed=jnp.zeros((), bool),
         key=key,
@@ -634,6 +745,7 @@ def _apply_anneal(
         log_likelihood=ll,
         ess=resampling.ess(lw),
         inconsistent=jnp.zeros((), bool),
+        keypoints_off=jnp.zeros((), bool),
         lost_frames=jnp.zeros((), jnp.int32),
         annealed=jnp.ones((), bool),
     )
@@ -645,6 +757,10 @@ def _apply_anneal(
     explained = evidence_deficit(lax.stop_gradient(post_ll), reference, u.num_obs) <= (
         config.inconsistency_nats
     )
+    if _checks_keypoints(config):
+        explained &= ~keypoints_unexplained(
+            *lax.stop_gradient((pos, quat, lw)), frame, scene, params.obs, config.model
+        )
     keep = ~u.inconsistent | explained
     return jax.tree_util.tree_map(lambda a, b: jnp.where(keep, a, b), new, u)
 
@@ -669,6 +785,7 @@ def _apply_reseed(
         params,
         config,
         u.num_obs,
+        u.keypoints_off,
     )
     return u._replace(
         positions=positions,
@@ -711,6 +828,7 @@ def _finish(u: _Updated, config: FilterConfig) -> tuple[FilterState, StepInfo]:
         | jnp.where(u.reinit, STATUS_REINITIALISED, 0)
         | jnp.where(u.inconsistent, STATUS_INCONSISTENT, 0)
         | jnp.where(u.annealed, STATUS_ANNEALED, 0)
+        | jnp.where(u.keypoints_off, STATUS_KEYPOINTS_UNEXPLAINED, 0)
     ).astype(jnp.int32)
     info = StepInfo(
         pose=est.pose,

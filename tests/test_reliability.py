@@ -8,6 +8,7 @@ paper's stereo rig, ``robust`` and ``2pt+em``) to keep the module fast.
 from __future__ import annotations
 
 import ast
+import dataclasses
 import os
 import signal
 import subprocess
@@ -16,11 +17,12 @@ import textwrap
 import time
 from pathlib import Path
 
+import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import batch_inputs
+from conftest import batch_inputs, rotvec_to_matrix
 
 from jaxneedle import api, contract
 from jaxneedle import filter as pf
@@ -200,6 +202,144 @@ def test_evidence_deficit_edge_cases():
     assert float(pf.evidence_deficit(-jnp.inf, ref, jnp.asarray(5))) == np.inf
     assert float(pf.evidence_deficit(jnp.nan, ref, jnp.asarray(5))) == np.inf
     assert float(pf.evidence_deficit(-jnp.inf, ref, jnp.asarray(0))) == 0.0
+
+
+# --------------------------------------------------------------------------- keypoints
+
+
+def _keypoint_reference(positions, rotations, weights, frame, seq, sigma_px, outlier_prob):
+    """Float64 NumPy / OpenCV: the keypoint test of ``filter.keypoints_unexplained``,
+    and its margin (the smallest |log odds| of inlier against outlier over the
+    keypoints, to skip cases on the boundary)."""
+    r, arc = float(seq.needle_radius), float(seq.needle_arc)
+    local = {
+        "tail": np.array([r, 0.0, 0.0]),
+        "tip": np.array([r * np.cos(arc), r * np.sin(arc), 0.0]),
+    }
+    w = np.asarray(weights, np.float64) / np.sum(weights)
+    counts, margin = {}, np.inf
+    for c in range(seq.num_cameras):
+        ext = np.asarray(seq.extrinsics[c], np.float64)[:3]
+        rvec, _ = cv2.Rodrigues(ext[:, :3])
+        area = float(np.prod(seq.image_size[c]))
+        for name in ("tail", "tip"):
+            valid = bool(np.asarray(getattr(frame, f"{name}_valid"))[c])
+            if not valid:
+                continue
+            world = positions + np.einsum("nij,j->ni", rotations, local[name])
+            k = np.asarray(seq.intrinsics[c], np.float64)
+            proj, _ = cv2.projectPoints(world, rvec, ext[:, 3], k, None)
+            detected = np.asarray(getattr(frame, f"{name}_px"), np.float64)[c]
+            d2 = np.sum((proj[:, 0] - detected) ** 2, axis=1)
+            s2 = float(sigma_px[c]) ** 2
+            q_in = np.sum(w * np.exp(-0.5 * d2 / s2) / (2 * np.pi * s2))
+            log_odds = np.log((1 - outlier_prob) * q_in + 1e-300) - np.log(outlier_prob / area)
+            margin = min(margin, abs(log_odds))
+            nv, no = counts.get(name, (0, 0))
+            counts[name] = (nv + 1, no + int(log_odds < 0))
+    nv_all = sum(v for v, _ in counts.values())
+    no_all = sum(o for _, o in counts.values())
+    flag = nv_all >= 2 and no_all == nv_all
+    flag |= any(v >= 2 and o == v for v, o in counts.values())
+    return flag, margin
+
+
+def test_keypoint_test_matches_a_float64_reference(step_setup):
+    seq, opts, scene, frames = step_setup
+    from jaxneedle.geometry import so3
+
+    frame0 = api.frame_at(frames, 3)
+    test = jax.jit(pf.keypoints_unexplained, static_argnums=6)
+    rng = np.random.default_rng(7)
+    sigma = np.asarray(opts.params.obs.sigma_px, np.float64)
+    p_out = float(opts.params.obs.outlier_prob)
+    seen, checked = {True: 0, False: 0}, 0
+    for _ in range(150):
+        pose = seq.gt_pose[3] + np.r_[rng.normal(0, 2e-4, 3), rng.normal(0, 5e-3, 3)]
+        m = 6
+        pos = pose[:3] + rng.normal(0, 1e-4, (m, 3))
+        rotvecs = pose[3:] + rng.normal(0, 2e-3, (m, 3))
+        quats = np.stack([np.asarray(so3.quat_from_axis_angle(jnp.asarray(v))) for v in rotvecs])
+        rots = np.stack([rotvec_to_matrix(v) for v in rotvecs])
+        logw = rng.normal(0, 1, m)
+        # Offsets of 0-9 sigma, in random directions, per keypoint and camera.
+        direction = rng.normal(0, 1, (2, seq.num_cameras, 2))
+        direction /= np.linalg.norm(direction, axis=-1, keepdims=True)
+        off = direction * rng.uniform(0, 9, (2, seq.num_cameras, 1))
+        valid = rng.uniform(size=(2, seq.num_cameras)) < 0.8
+        frame = frame0._replace(
+            tail_px=frame0.tail_px + jnp.asarray(off[0] * sigma[:, None], jnp.float32),
+            tip_px=frame0.tip_px + jnp.asarray(off[1] * sigma[:, None], jnp.float32),
+            tail_valid=jnp.asarray(valid[0]),
+            tip_valid=jnp.asarray(valid[1]),
+        )
+        want, margin = _keypoint_reference(pos, rots, np.exp(logw), frame, seq, sigma, p_out)
+        if margin < 1e-2:
+            continue  # on the boundary: float32 may go either way
+        got = bool(
+            test(
+                jnp.asarray(pos, jnp.float32),
+                jnp.asarray(quats, jnp.float32),
+                jnp.asarray(logw, jnp.float32),
+                frame,
+                scene,
+                opts.params.obs,
+                opts.config.model,
+            )
+        )
+        assert got == want, (off, valid)
+        seen[want] += 1
+        checked += 1
+    assert checked >= 140 and min(seen.values()) >= 20, seen
+
+
+def test_keypoint_flag_in_one_robust_step(step_setup):
+    """Tail and tip moved in both cameras: flagged (and inconsistent); the tail moved in
+    one camera only (an ordinary outlier): not flagged."""
+    seq, opts, scene, frames = step_setup
+    frame = api.frame_at(frames, 1)
+    state = _state_around(seq.gt_pose[0], opts)
+    shift = jnp.asarray([12.0, -9.0], jnp.float32)  # 15 px, 15 sigma
+    _, info = _step(state, frame, scene, opts)
+    assert not int(info.status) & (pf.STATUS_KEYPOINTS_UNEXPLAINED | pf.STATUS_INCONSISTENT)
+    moved = frame._replace(tail_px=frame.tail_px + shift, tip_px=frame.tip_px - shift)
+    _, info = _step(state, moved, scene, opts)
+    assert int(info.status) & pf.STATUS_KEYPOINTS_UNEXPLAINED
+    assert int(info.status) & pf.STATUS_INCONSISTENT
+    tip_only = frame._replace(tip_px=frame.tip_px + shift)  # the tip in every camera
+    _, info = _step(state, tip_only, scene, opts)
+    assert int(info.status) & pf.STATUS_KEYPOINTS_UNEXPLAINED
+    one = frame._replace(tail_px=frame.tail_px.at[0].add(shift))
+    _, info = _step(state, one, scene, opts)
+    assert not int(info.status) & pf.STATUS_KEYPOINTS_UNEXPLAINED
+    # 2pt+em has no keypoint test (its deficit is not capped): the flag never appears.
+    assert not pf._checks_keypoints(api.make_options(2, "2pt+em", N).config)
+    cfg = api.make_options(2, "robust", N).config
+    assert pf._checks_keypoints(cfg)
+    assert not pf._checks_keypoints(dataclasses.replace(cfg, keypoint_check=False))
+
+
+def test_small_regrasp_is_recovered_and_a_tail_tip_swap_is_flagged(fault_runs):
+    """The simulator's default jump (1.5 mm, 0.25 rad): the robust mixture explained the
+    moved tip as an outlier and stayed about 2-3 mm and 13-20 deg off, unflagged, before
+    the keypoint test.  A swap is flagged on its frames and not re-seeded (the needle
+    turned over explains it as well, but lies pi away)."""
+    sim = _sim(Faults(jump_frame=JUMP))
+    r = _track(sim.sequence)
+    _assert_finite_result(r)
+    kp = np.flatnonzero(r.status & pf.STATUS_KEYPOINTS_UNEXPLAINED)
+    reinit = np.flatnonzero(r.status & pf.STATUS_REINITIALISED)
+    assert kp.size and JUMP <= kp[0] <= JUMP + 2, kp
+    assert reinit.size and reinit[0] <= JUMP + 12, reinit
+    err = pose_errors(r.pose, sim.sequence.gt_pose)
+    assert np.max(err["position_mm"][-20:]) < 1.5
+    assert np.max(err["rotation_deg"][-20:]) < 5.0
+    _, swap = fault_runs["swap"]
+    swapped = np.zeros(T, bool)
+    swapped[20:30] = True
+    kp = (swap.status & pf.STATUS_KEYPOINTS_UNEXPLAINED) > 0
+    assert np.count_nonzero(kp[swapped]) >= 7 and not np.any(kp[:20]), np.flatnonzero(kp)
+    assert not np.any(swap.status & pf.STATUS_REINITIALISED)
 
 
 # --------------------------------------------------------------------------- recovery
