@@ -364,8 +364,9 @@ def test_jump_is_flagged_and_recovered_by_reinitialisation(jump_runs):
     assert inconsistent.size and JUMP <= inconsistent[0] <= JUMP + 2, inconsistent
     k = api.DEFAULT_REINIT_AFTER
     assert reinit.size and inconsistent[0] + k - 1 <= reinit[0] <= JUMP + 12, reinit
-    # Low confidence while unsure: the ESS drops at the jump.
-    assert r.ess[JUMP : JUMP + 3].min() < 0.25 * N
+    # Flagged while unsure: the re-seed follows k inconsistent frames in a row.
+    flagged = (r.status[reinit[0] - k + 1 : reinit[0] + 1] & pf.STATUS_INCONSISTENT) > 0
+    assert flagged.all(), r.status[JUMP : reinit[0] + 1]
     err = pose_errors(r.pose, sim.sequence.gt_pose)
     frames = _recovery_frames(err["position_mm"], JUMP)
     assert frames <= 25, frames
