@@ -42,9 +42,10 @@ STATUS_INCONSISTENT = 64
 #: The frame's likelihood was applied in stages (``FilterConfig.anneal_below``): the
 #: prediction was far broader than the detections (typically a broad prior at the start).
 STATUS_ANNEALED = 128
-#: ``robust`` models: every identified keypoint of the frame (tail and tip, at least two
-#: valid) is more likely an outlier than a detection of the predicted needle
-#: (``keypoints_unexplained``).  Such a frame is also flagged ``STATUS_INCONSISTENT``.
+#: ``robust`` models: the tail or the tip is more likely an outlier than a detection of
+#: the predicted needle in every camera that sees it (at least two), or all of the
+#: frame's tail and tip detections are (at least two; ``keypoints_unexplained``).  Such a
+#: frame is also flagged ``STATUS_INCONSISTENT``.
 STATUS_KEYPOINTS_UNEXPLAINED = 256
 
 #: Each status bit's name in reports (``status_counts``, the CLI's ``track`` summary).
@@ -97,14 +98,15 @@ class FilterConfig:
     #: have a reference: models with an ellipse, pose or nccs term never flag.
     inconsistency_nats: float = 8.0
     #: Track-loss detection for outlier-robust models (``model.robust``): also flag a
-    #: frame (``STATUS_KEYPOINTS_UNEXPLAINED`` and ``STATUS_INCONSISTENT``) when every
-    #: valid tail and tip detection, at least two, is more likely an outlier than a
-    #: detection of the predicted needle (``keypoints_unexplained``).  The robust
-    #: mixture caps what one observation can cost, so a needle that moved in the
-    #: gripper (a regrasp) or a detector that swaps tail and tip could be explained as
-    #: "tail and tip are outliers" while the body points hold the frame's mean deficit
-    #: under ``inconsistency_nats``.  Outliers that strike one keypoint at a time do not
-    #: trip it.  No effect on non-robust models (their deficit is not capped).
+    #: frame (``STATUS_KEYPOINTS_UNEXPLAINED`` and ``STATUS_INCONSISTENT``) when the
+    #: tail or the tip is more likely an outlier than a detection of the predicted
+    #: needle in every camera that sees it (at least two), or when all the tail and tip
+    #: detections are (``keypoints_unexplained``).  The robust mixture caps what one
+    #: observation can cost, so a needle that moved in the gripper (a regrasp) or a
+    #: detector that swaps tail and tip could be explained as "the tip is an outlier"
+    #: while the other points hold the frame's mean deficit under
+    #: ``inconsistency_nats``.  Outliers that strike one detection at a time do not trip
+    #: it.  No effect on non-robust models (their deficit is not capped).
     keypoint_check: bool = True
     #: Tempered update of an inconsistent frame: on a frame flagged
     #: ``STATUS_INCONSISTENT``, the likelihood is raised to the largest power beta <= 1
@@ -373,10 +375,11 @@ def keypoints_unexplained(
     obs: ObsParams,
     model: presets.ObservationModel,
 ) -> Array:
-    """() bool: every valid identified keypoint (tail, tip), at least two of them, is
-    more likely an outlier than a detection of the weighted cloud's needle.
+    """() bool: the tail or the tip is more likely an outlier than a detection of the
+    weighted cloud's needle in every camera where it is valid (at least two cameras), or
+    every valid tail and tip detection of the frame is (at least two).
 
-    Keypoint by keypoint, the robust mixture's posterior predictive test:
+    Detection by detection, the robust mixture's posterior predictive test:
     ``(1 - p) sum_i w_i N(o; proj_i, sigma^2 I) < p / area`` (``p`` the outlier
     probability, ``area`` the image's).  With ``p = 0.05`` and a sharp cloud the boundary
     lies about 4.9 sigma from the predicted pixel.  The test reads ``log_weight``
