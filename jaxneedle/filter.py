@@ -485,10 +485,10 @@ def _reseed(
     # cloud lost nor let a pose fitted to them take over: (1) the old cloud is lost under
     # the robust model too; (2) the best re-seeded particle explains the frame about as
     # well as a tracked needle does (clean frames: 0.5-2 nats per observation; here at
-    # most half the flag threshold); (3) the re-seeded cloud beats the old one.  A frame
-    # flagged by the keypoint test (``keypoints_unexplained``, robust models) counts as
-    # lost for (1) when its old cloud left the keypoints unexplained, and is re-seeded
-    # only if the new particles explain them.
+    # most half the flag threshold); (3) the re-seeded cloud beats the old one.  Where the
+    # keypoint test runs (``keypoints_unexplained``, robust models), a frame it flagged
+    # also counts as lost for (1) (within KEYPOINT_RESEED_MAX_RAD, below), and every
+    # re-seed, whatever asked for it, needs re-seeded particles that explain the keypoints.
     rmodel = dataclasses.replace(config.model, robust=True)
     rref = reference_log_likelihood(frame, scene, params.obs, rmodel)
     old_rll, _ = particle_log_likelihoods(positions, quats, frame, scene, params.obs, rmodel)
