@@ -242,12 +242,15 @@ def make_options(
     ess_threshold: float = 0.5,
     obs_params: ObsParams | None = None,
     reinit_after: int | None = None,
+    keypoint_check: bool = True,
 ) -> Options:
     """Validate the user's options (host side) and build config and parameters.
 
     ``reinit_after``: re-initialise from the detections after this many consecutive
     inconsistent frames (``jaxneedle.filter.STATUS_INCONSISTENT``); 0 disables it; None:
-    ``DEFAULT_REINIT_AFTER`` for outlier-robust models, else 0.
+    ``DEFAULT_REINIT_AFTER`` for outlier-robust models, else 0.  ``keypoint_check``:
+    run the frame-level keypoint test of outlier-robust models
+    (``filter.FilterConfig.keypoint_check``).
     """
     model = presets.get_model(model)
     num_particles = _check_int("num_particles", num_particles, 1)
@@ -255,6 +258,8 @@ def make_options(
     if reinit_after is None:
         reinit_after = DEFAULT_REINIT_AFTER if model.robust else 0
     reinit_after = _check_int("reinit_after", reinit_after, 0)
+    if not isinstance(keypoint_check, bool | np.bool_):
+        raise ValueError(f"keypoint_check: expected True or False, got {keypoint_check!r}")
     nats = pf.FilterConfig.inconsistency_nats if model.robust else GAUSSIAN_INCONSISTENCY_NATS
     _not_text("ess_threshold", ess_threshold)
     config = pf.FilterConfig(
@@ -263,6 +268,7 @@ def make_options(
         resampling=resampling,
         ess_threshold=float(ess_threshold),
         reinit_after=reinit_after,
+        keypoint_check=bool(keypoint_check),
         inconsistency_nats=nats,
         inconsistent_ess_floor=0.0 if model.robust else INCONSISTENT_ESS_FLOOR,
         anneal_below=ANNEAL_BELOW,
@@ -425,6 +431,7 @@ def track(
     obs_params: ObsParams | None = None,
     chunk_size: int = DEFAULT_CHUNK,
     reinit_after: int | None = None,
+    keypoint_check: bool = True,
 ) -> TrackResult:
     """Track the needle through a whole sequence (Algorithm 1, offline).
 
@@ -446,6 +453,11 @@ def track(
         inconsistent frames (status bit ``STATUS_INCONSISTENT``; the re-seeded frame has
         ``STATUS_REINITIALISED``); 0 disables it; None (default): 3 for the
         outlier-robust ``robust`` preset, 0 for the others (see ``DEFAULT_REINIT_AFTER``).
+      keypoint_check: for outlier-robust models, flag a frame whose tail or tip the
+        cloud explains in none of the cameras that see it (status bit
+        ``STATUS_KEYPOINTS_UNEXPLAINED``, ``filter.keypoints_unexplained``); it counts
+        toward ``reinit_after``.  False turns the test off (with detections much noisier
+        than ``pixel_sigma`` it fires on chance deviations).  Other models never run it.
 
     Returns:
       A ``TrackResult`` (the contract's result fields).
@@ -473,6 +485,7 @@ def track(
         ess_threshold,
         obs_params,
         reinit_after,
+        keypoint_check,
     )
     chunk_size = _check_int("chunk_size", chunk_size, 1)
     scene = scene_from_sequence(seq)
@@ -594,6 +607,7 @@ def track_batch(
     chunk_size: int = DEFAULT_CHUNK,
     devices=None,
     reinit_after: int | None = None,
+    keypoint_check: bool = True,
 ) -> list[TrackResult]:
     """Track many sequences at once (``vmap`` over sequences), same options as ``track``.
 
@@ -638,6 +652,7 @@ def track_batch(
         ess_threshold,
         obs_params,
         reinit_after,
+        keypoint_check,
     )
     chunk_size = _check_int("chunk_size", chunk_size, 1)
     if opts.seed + len(seqs) - 1 > MAX_SEED:
@@ -796,6 +811,7 @@ class Tracker:
         ess_threshold: float = 0.5,
         obs_params: ObsParams | None = None,
         reinit_after: int | None = None,
+        keypoint_check: bool = True,
     ):
         self._template = _scene_template(scene, num_body, init_pose)
         self._opts = make_options(
@@ -810,6 +826,7 @@ class Tracker:
             ess_threshold,
             obs_params,
             reinit_after,
+            keypoint_check,
         )
         sizes = self._template.image_size
         if self._opts.config.model.needs_images and np.any(sizes != sizes[0]):

@@ -427,10 +427,11 @@ def keypoints_unexplained(
     return flag
 
 
-#: The largest rotation (rad) between the old and the re-seeded cloud's best particles
-#: for a re-seed asked for by the keypoint test alone (``_reseed``): a regrasp turns the
-#: needle in the gripper by tenths of a radian, a tail/tip swap by about pi.
-KEYPOINT_RESEED_MAX_RAD = 0.5 * np.pi
+#: The largest rotation (rad) between the old cloud's best particle and a re-seeded one
+#: for a re-seed asked for by the keypoint test alone (``_reseed``; farther re-seeded
+#: particles are dropped): a regrasp turns the needle in the gripper by tenths of a
+#: radian; a tail/tip swap by about pi, the frame's other circle pose by about 90 deg.
+KEYPOINT_RESEED_MAX_RAD = 0.25 * np.pi
 
 
 def _checks_keypoints(config: FilterConfig) -> bool:
@@ -474,12 +475,6 @@ def _reseed(
     new_pos, new_quat = sample_prior(key, prior, n_new)
     new_ll, _ = particle_log_likelihoods(new_pos, new_quat, frame, scene, params.obs, config.model)
     new_ll = resampling.sanitize(new_ll)
-    new_evidence = logsumexp(new_ll) - jnp.log(n_new)  # log mean likelihood
-    # The new particles already are draws from (an approximation of) p(x | o_t): they
-    # share their mass, (n_new / n) times their mean likelihood, equally; weighting each
-    # by p(o_t | x) again would count the frame twice and, on a rig that cannot tell the
-    # two circle poses apart in one frame, drop one of them before later frames decide.
-    new_lw = jnp.full((n_new,), new_evidence - jnp.log(n), joint_log_weight.dtype)
     # The decision is taken under the outlier-robust variant of the model, so that a few
     # outliers (which make a non-robust model's evidence collapse) neither declare a good
     # cloud lost nor let a pose fitted to them take over: (1) the old cloud is lost under
@@ -487,7 +482,7 @@ def _reseed(
     # well as a tracked needle does (clean frames: 0.5-2 nats per observation; here at
     # most half the flag threshold); (3) the re-seeded cloud beats the old one.  Where the
     # keypoint test runs (``keypoints_unexplained``, robust models), a frame it flagged
-    # also counts as lost for (1) (within KEYPOINT_RESEED_MAX_RAD, below), and every
+    # also counts as lost for (1) (with the re-seeded particles gated, below), and every
     # re-seed, whatever asked for it, needs re-seeded particles that explain the keypoints.
     rmodel = dataclasses.replace(config.model, robust=True)
     rref = reference_log_likelihood(frame, scene, params.obs, rmodel)
@@ -498,24 +493,43 @@ def _reseed(
     else:
         new_rll, _ = particle_log_likelihoods(new_pos, new_quat, frame, scene, params.obs, rmodel)
         new_rll = resampling.sanitize(new_rll)
-    new_rev = logsumexp(new_rll) - jnp.log(n_new)
     thr = config.inconsistency_nats
     old_lost = evidence_deficit(old_rev, rref, num_obs) > thr
-    new_explains = evidence_deficit(jnp.max(new_rll), rref, num_obs) <= 0.5 * thr
+    gate_ok = jnp.ones((), bool)
     if _checks_keypoints(config):
         # Flagged by the keypoint test alone, the old cloud still explains the body points:
         # the needle moved in the gripper (a regrasp), or the detector mistakes the tail
         # or the tip (a tail/tip swap is explained as well by the needle turned over).
-        # Only the first is re-seeded: the best re-seeded particle must lie within
-        # KEYPOINT_RESEED_MAX_RAD of the old cloud's best.
-        best_new = new_quat[fastmath.first_argmax(new_rll)]
+        # Only the first is re-seeded, with the re-seeded particles farther than
+        # KEYPOINT_RESEED_MAX_RAD from the old cloud's best dropped (the turned-over
+        # needle, the frame's other circle pose) and their slots refilled with copies of
+        # the near ones (a draw with replacement); without a near one, no re-seed.
         best_old = quats[fastmath.first_argmax(joint_log_weight)]
-        near = so3.angle_between(best_new, best_old) <= KEYPOINT_RESEED_MAX_RAD
-        old_lost |= keypoints_off & near
+        angle = jax.vmap(so3.angle_between, (0, None))(new_quat, best_old)
+        near = angle <= KEYPOINT_RESEED_MAX_RAD
+        gated = keypoints_off & ~old_lost
+        any_near = jnp.any(near)
+        pick = resampling.get_resampler(config.resampling)(
+            jax.random.fold_in(key, 1), jnp.where(near | ~any_near, 0.0, -jnp.inf)
+        )
+        pick = jnp.where(gated, pick, jnp.arange(n_new))
+        new_pos, new_quat = new_pos[pick], new_quat[pick]
+        new_ll, new_rll = new_ll[pick], new_rll[pick]
+        gate_ok = ~gated | any_near
+        old_lost |= keypoints_off
+    new_evidence = logsumexp(new_ll) - jnp.log(n_new)  # log mean likelihood
+    # The new particles already are draws from (an approximation of) p(x | o_t): they
+    # share their mass, (n_new / n) times their mean likelihood, equally; weighting each
+    # by p(o_t | x) again would count the frame twice and, on a rig that cannot tell the
+    # two circle poses apart in one frame, drop one of them before later frames decide.
+    new_lw = jnp.full((n_new,), new_evidence - jnp.log(n), joint_log_weight.dtype)
+    new_rev = logsumexp(new_rll) - jnp.log(n_new)
+    new_explains = evidence_deficit(jnp.max(new_rll), rref, num_obs) <= 0.5 * thr
+    if _checks_keypoints(config):
         new_explains &= ~keypoints_unexplained(
             new_pos, new_quat, jnp.zeros_like(new_rll), frame, scene, params.obs, config.model
         )
-    accept = ok & old_lost & new_explains & (new_rev > old_rev)
+    accept = ok & gate_ok & old_lost & new_explains & (new_rev > old_rev)
     idx = jnp.argsort(joint_log_weight)[:n_new]  # the lowest weights
     pos = positions.at[idx].set(new_pos)
     quat = quats.at[idx].set(new_quat)

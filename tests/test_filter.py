@@ -503,6 +503,8 @@ def test_bad_options_rejected_before_tracing():
         ({"pixel_sigma": "1.0"}, "pixel_sigma: expected a number"),  # NumPy would take it
         ({"ess_threshold": "0.5"}, "ess_threshold: expected a number"),
         ({"motion_std": ("1e-4", "1e-3")}, "motion_std"),
+        ({"keypoint_check": "no"}, "keypoint_check: expected True or False"),
+        ({"keypoint_check": 0}, "keypoint_check"),
     ]:
         with pytest.raises(ValueError, match=field):
             jn.track(sim.sequence, **kwargs)

@@ -26,6 +26,7 @@ from conftest import batch_inputs, rotvec_to_matrix
 
 from jaxneedle import api, contract
 from jaxneedle import filter as pf
+from jaxneedle.geometry import so3
 from jaxneedle.metrics import pose_errors
 from jaxneedle.simulator import Faults, simulate
 from jaxneedle.types import Frame
@@ -317,6 +318,10 @@ def test_keypoint_flag_in_one_robust_step(step_setup):
     cfg = api.make_options(2, "robust", N).config
     assert pf._checks_keypoints(cfg)
     assert not pf._checks_keypoints(dataclasses.replace(cfg, keypoint_check=False))
+    off = api.make_options(2, "robust", N, keypoint_check=False).config
+    assert off == dataclasses.replace(cfg, keypoint_check=False)
+    tracker = api.Tracker(seq, model="robust", num_particles=N, keypoint_check=False)
+    assert tracker._opts.config == off
 
 
 def test_small_regrasp_is_recovered_and_a_tail_tip_swap_is_flagged(fault_runs):
@@ -492,6 +497,67 @@ def test_reinitialisation_reseeds_a_lost_cloud(step_setup):
     assert int(info.status) & pf.STATUS_INCONSISTENT
     assert not int(info.status) & pf.STATUS_REINITIALISED
     assert int(new.lost_frames) == k - 1
+
+
+def _keypoint_reseed(state, frame, scene, opts):
+    """``_update`` then ``_apply_reseed`` (jitted, traced afresh: the gate constant is
+    read at trace time)."""
+
+    def run(state, frame, scene, params):
+        u = pf._update(state, frame, scene, params, opts.config)
+        return u, pf._apply_reseed(u, frame, scene, params, opts.config)
+
+    return jax.jit(run)(state, frame, scene, opts.params)
+
+
+def test_keypoint_reseed_keeps_only_particles_near_the_old_cloud(step_setup, monkeypatch):
+    """A re-seed asked for by the keypoint test alone (the needle slid 0.5 rad along its
+    circle in the gripper: body points explained, tail and tip not) keeps only the
+    re-seeded particles within KEYPOINT_RESEED_MAX_RAD of the old cloud's best one, and
+    fills the dropped ones' slots with copies of those kept.  The proposal also holds
+    particles near the frame's other circle pose, about 95 deg away: gating on the best
+    re-seeded particle alone kept them, and that frame's estimate was 67-78 deg off
+    under mis-specified pixel noise."""
+    from jaxneedle import initialise
+
+    seq, opts, scene, frames = step_setup
+    frame = api.frame_at(frames, 1)
+    slid = seq.gt_pose[1].copy()
+    r = rotvec_to_matrix(slid[3:]) @ rotvec_to_matrix(np.array([0.0, 0.0, 0.5]))
+    slid[3:] = cv2.Rodrigues(r)[0].ravel()
+    state = _state_around(slid, opts, lost=opts.config.reinit_after - 1)
+    n_new = int(round(opts.config.reinit_fraction * N))
+
+    def angles(u, quats):
+        best = u.quats[int(np.argmax(np.asarray(u.joint_log_weight)))]
+        return np.asarray(jax.vmap(so3.angle_between, (0, None))(quats, best))
+
+    def check(gate):
+        """Re-seed under ``gate``; returns the proposal's angles to the old best."""
+        u, v = _keypoint_reseed(state, frame, scene, opts)
+        assert bool(u.keypoints_off) and bool(v.reinit)
+        reference = pf.reference_log_likelihood(frame, scene, opts.params.obs, opts.config.model)
+        deficit = pf.evidence_deficit(u.log_evidence, reference, u.num_obs)
+        assert float(deficit) <= opts.config.inconsistency_nats  # the keypoints alone
+        prior, ok = initialise.prior_from_frame(frame, scene, opts.params.obs.sigma_px)
+        _, proposal = pf.sample_prior(jax.random.fold_in(u.k_resample, 1), prior, n_new)
+        proposal_angle = angles(u, proposal)
+        assert bool(ok) and np.any(proposal_angle > gate)
+        changed = np.any(np.asarray(v.quats) != np.asarray(u.quats), axis=1)
+        assert np.count_nonzero(changed) == n_new  # every slot refilled
+        assert np.all(angles(u, v.quats)[changed] <= gate)
+        assert len(np.unique(np.asarray(v.quats)[changed], axis=0)) < n_new  # copies
+        lw = np.asarray(v.log_weight, np.float64)
+        assert np.all(np.isfinite(lw))
+        np.testing.assert_allclose(np.log(np.sum(np.exp(lw))), 0.0, atol=1e-4)
+        return proposal_angle
+
+    proposal_angle = check(pf.KEYPOINT_RESEED_MAX_RAD)
+    assert np.any(proposal_angle > np.pi / 3)  # the other circle pose
+    # A tighter gate, the median of the proposal's near particles: half of those go too.
+    near = proposal_angle[proposal_angle <= pf.KEYPOINT_RESEED_MAX_RAD]
+    monkeypatch.setattr(pf, "KEYPOINT_RESEED_MAX_RAD", float(np.median(near)))
+    check(pf.KEYPOINT_RESEED_MAX_RAD)
 
 
 def test_reinitialisation_refuses_inexplicable_detections(step_setup):
