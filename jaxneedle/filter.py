@@ -503,16 +503,17 @@ def _reseed(
         # Only the first is re-seeded, with the re-seeded particles farther than
         # KEYPOINT_RESEED_MAX_RAD from the old cloud's best dropped (the turned-over
         # needle, the frame's other circle pose) and their slots refilled with copies of
-        # the near ones (a draw with replacement); without a near one, no re-seed.
+        # near ones (a draw with replacement; the near ones stay); without a near one,
+        # no re-seed.
         best_old = quats[fastmath.first_argmax(joint_log_weight)]
         angle = jax.vmap(so3.angle_between, (0, None))(new_quat, best_old)
         near = angle <= KEYPOINT_RESEED_MAX_RAD
         gated = keypoints_off & ~old_lost
         any_near = jnp.any(near)
-        pick = resampling.get_resampler(config.resampling)(
+        fill = resampling.get_resampler(config.resampling)(
             jax.random.fold_in(key, 1), jnp.where(near | ~any_near, 0.0, -jnp.inf)
         )
-        pick = jnp.where(gated, pick, jnp.arange(n_new))
+        pick = jnp.where(gated & ~near & any_near, fill, jnp.arange(n_new))
         new_pos, new_quat = new_pos[pick], new_quat[pick]
         new_ll, new_rll = new_ll[pick], new_rll[pick]
         gate_ok = ~gated | any_near

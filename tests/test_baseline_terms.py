@@ -95,9 +95,12 @@ def test_whitened_fit_error_is_chi_squared_with_five_dof(x64):
 def test_ep_features_stay_finite_for_a_wild_fit_on_clean_data():
     """A clean simulated frame (paper scene, moving, seed 2, frame 6) whose camera-1 fit
     has semi-axes of 1459 x 111 px: its covariance's float32 Cholesky gave NaN, so every
-    particle scored NaN (then -inf) and the frame's tail and tip were lost too.  Now that
-    camera is switched off, the features are finite, and the true pose has a finite
-    log-likelihood and gradient."""
+    particle scored NaN (then -inf) and the frame's tail and tip were lost too.  Now a
+    camera whose Cholesky fails is switched off, the features are finite, and the true
+    pose has a finite log-likelihood and gradient.  Whether this covariance's float32
+    Cholesky fails depends on the host's rounding: it did where the test was written,
+    and not on the 2026-12-18 CI host (NumPy 2.4.6, OpenCV 5.1), where the camera stays
+    on with finite features."""
     import jaxneedle as jn
     from jaxneedle import api
 
@@ -106,7 +109,10 @@ def test_ep_features_stay_finite_for_a_wild_fit_on_clean_data():
     params = api.make_options(seq.num_cameras, "2pt+ep", 100).params.obs
     feats = ep.prepare_ep(frame, params)
     assert float(feats.params[1, 2]) > 1000.0  # the wild fit
-    assert int(feats.status[1]) == 0 and not bool(feats.ok[1])
+    assert int(feats.status[1]) == 0
+    if not bool(feats.ok[1]):  # switched off: the fallback whitening, diag(1 / ep_std)
+        expected = np.diag(1.0 / np.asarray(params.ep_std, np.float64))
+        np.testing.assert_allclose(np.asarray(feats.whitening[1]), expected, rtol=1e-6)
     assert np.all(np.isfinite(np.asarray(feats.whitening)))
     assert np.all(np.isfinite(np.asarray(feats.log_norm)))
     scene = jn.scene_from_sequence(seq)

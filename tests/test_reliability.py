@@ -500,12 +500,18 @@ def test_reinitialisation_reseeds_a_lost_cloud(step_setup):
 
 
 def _keypoint_reseed(state, frame, scene, opts):
-    """``_update`` then ``_apply_reseed`` (jitted, traced afresh: the gate constant is
-    read at trace time)."""
+    """``_update`` then ``_apply_reseed``, and the re-seed's proposal (its quaternions,
+    drawn as ``_reseed`` draws them, and whether the frame could be reconstructed);
+    jitted, traced afresh: the gate constant is read at trace time."""
+    from jaxneedle import initialise
+
+    n_new = int(round(opts.config.reinit_fraction * opts.config.num_particles))
 
     def run(state, frame, scene, params):
         u = pf._update(state, frame, scene, params, opts.config)
-        return u, pf._apply_reseed(u, frame, scene, params, opts.config)
+        prior, ok = initialise.prior_from_frame(frame, scene, params.obs.sigma_px)
+        _, proposal = pf.sample_prior(jax.random.fold_in(u.k_resample, 1), prior, n_new)
+        return u, pf._apply_reseed(u, frame, scene, params, opts.config), proposal, ok
 
     return jax.jit(run)(state, frame, scene, opts.params)
 
@@ -514,12 +520,11 @@ def test_keypoint_reseed_keeps_only_particles_near_the_old_cloud(step_setup, mon
     """A re-seed asked for by the keypoint test alone (the needle slid 0.5 rad along its
     circle in the gripper: body points explained, tail and tip not) keeps only the
     re-seeded particles within KEYPOINT_RESEED_MAX_RAD of the old cloud's best one, and
-    fills the dropped ones' slots with copies of those kept.  The proposal also holds
+    fills the dropped ones' slots with copies of those kept (and with none near enough,
+    does not re-seed).  The proposal also holds
     particles near the frame's other circle pose, about 95 deg away: gating on the best
     re-seeded particle alone kept them, and that frame's estimate was 67-78 deg off
     under mis-specified pixel noise."""
-    from jaxneedle import initialise
-
     seq, opts, scene, frames = step_setup
     frame = api.frame_at(frames, 1)
     slid = seq.gt_pose[1].copy()
@@ -534,19 +539,22 @@ def test_keypoint_reseed_keeps_only_particles_near_the_old_cloud(step_setup, mon
 
     def check(gate):
         """Re-seed under ``gate``; returns the proposal's angles to the old best."""
-        u, v = _keypoint_reseed(state, frame, scene, opts)
+        u, v, proposal, ok = _keypoint_reseed(state, frame, scene, opts)
         assert bool(u.keypoints_off) and bool(v.reinit)
         reference = pf.reference_log_likelihood(frame, scene, opts.params.obs, opts.config.model)
         deficit = pf.evidence_deficit(u.log_evidence, reference, u.num_obs)
         assert float(deficit) <= opts.config.inconsistency_nats  # the keypoints alone
-        prior, ok = initialise.prior_from_frame(frame, scene, opts.params.obs.sigma_px)
-        _, proposal = pf.sample_prior(jax.random.fold_in(u.k_resample, 1), prior, n_new)
         proposal_angle = angles(u, proposal)
         assert bool(ok) and np.any(proposal_angle > gate)
         changed = np.any(np.asarray(v.quats) != np.asarray(u.quats), axis=1)
         assert np.count_nonzero(changed) == n_new  # every slot refilled
-        assert np.all(angles(u, v.quats)[changed] <= gate)
+        assert np.all(angles(u, v.quats)[changed] <= gate + 1e-5)  # jit vs eager round-off
         assert len(np.unique(np.asarray(v.quats)[changed], axis=0)) < n_new  # copies
+        # The near ones are all there (the far ones' slots hold copies of near ones).
+        new_q = np.asarray(v.quats)[changed]
+        near_q = np.asarray(proposal)[proposal_angle <= gate - 1e-5]
+        gap = np.abs(near_q[:, None, :] - new_q[None, :, :]).max(axis=2).min(axis=1)
+        assert np.all(gap < 1e-6), gap.max()
         lw = np.asarray(v.log_weight, np.float64)
         assert np.all(np.isfinite(lw))
         np.testing.assert_allclose(np.log(np.sum(np.exp(lw))), 0.0, atol=1e-4)
@@ -558,6 +566,12 @@ def test_keypoint_reseed_keeps_only_particles_near_the_old_cloud(step_setup, mon
     near = proposal_angle[proposal_angle <= pf.KEYPOINT_RESEED_MAX_RAD]
     monkeypatch.setattr(pf, "KEYPOINT_RESEED_MAX_RAD", float(np.median(near)))
     check(pf.KEYPOINT_RESEED_MAX_RAD)
+    # No re-seeded particle near enough: no re-seed, the cloud as it was.
+    monkeypatch.setattr(pf, "KEYPOINT_RESEED_MAX_RAD", -1.0)
+    u, v, _, _ = _keypoint_reseed(state, frame, scene, opts)
+    assert bool(u.keypoints_off) and not bool(v.reinit)
+    np.testing.assert_array_equal(np.asarray(v.quats), np.asarray(u.quats))
+    np.testing.assert_array_equal(np.asarray(v.log_weight), np.asarray(u.log_weight))
 
 
 def test_reinitialisation_refuses_inexplicable_detections(step_setup):
