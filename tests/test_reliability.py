@@ -521,10 +521,9 @@ def test_keypoint_reseed_keeps_only_particles_near_the_old_cloud(step_setup, mon
     circle in the gripper: body points explained, tail and tip not) keeps only the
     re-seeded particles within KEYPOINT_RESEED_MAX_RAD of the old cloud's best one, and
     fills the dropped ones' slots with copies of those kept (and with none near enough,
-    does not re-seed).  The proposal also holds
-    particles near the frame's other circle pose, about 95 deg away: gating on the best
-    re-seeded particle alone kept them, and that frame's estimate was 67-78 deg off
-    under mis-specified pixel noise."""
+    does not re-seed).  The proposal also holds particles near the frame's other circle
+    pose, about 95 deg away: gating on the best re-seeded particle alone kept them, and
+    that frame's estimate was 67-78 deg off under mis-specified pixel noise."""
     seq, opts, scene, frames = step_setup
     frame = api.frame_at(frames, 1)
     slid = seq.gt_pose[1].copy()
