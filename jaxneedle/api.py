@@ -881,6 +881,48 @@ class Tracker:
         self._state = None
         self.frames_seen = 0
 
+    @property
+    def noise(self) -> pf.FilterParams:
+        """The noise the next ``update`` assumes: ``motion_std`` (6,) and ``obs`` (an
+        ``ObsParams``, ``obs.sigma_px`` (C,)), as set at construction or by
+        ``set_noise``."""
+        return self._opts.params
+
+    def set_noise(self, pixel_sigma=None, motion_std=None, obs_params=None) -> None:
+        """Change the noise the filter assumes, from the next ``update`` on, keeping the
+        particle cloud: say, the values ``jaxneedle.learn.learn_noise`` found on a
+        recorded sequence, or a larger pixel noise while the detector is unsure.
+
+        The noise is an argument of the compiled step, not part of its configuration:
+        nothing is traced or compiled again.  Arguments left as None keep their value.
+
+        Args:
+          pixel_sigma: a scalar or one value per camera (px); replaces
+            ``obs.sigma_px`` and keeps the other observation parameters.
+          motion_std: ``(position_m, rotation_rad)``, the motion noise per frame.
+          obs_params: every observation parameter at once (an ``ObsParams``, checked as
+            in ``track``); not together with ``pixel_sigma``.
+
+        Raises:
+          ValueError: naming the argument or field; the tracker is unchanged.
+        """
+        if pixel_sigma is not None and obs_params is not None:
+            raise ValueError(
+                "pixel_sigma: expected None when obs_params is given (obs_params.sigma_px "
+                f"sets it), got {pixel_sigma!r}"
+            )
+        c = self._template.num_cameras
+        params = self._opts.params
+        if obs_params is not None:
+            params = params._replace(obs=check_obs_params(obs_params, c))
+        if pixel_sigma is not None:
+            sigma = jnp.asarray(_check_sigma(pixel_sigma, c), DTYPE)
+            params = params._replace(obs=params.obs._replace(sigma_px=sigma))
+        if motion_std is not None:
+            pos, rot = _pair("motion_std", motion_std, DEFAULT_MOTION_STD)
+            params = params._replace(motion_std=default_motion_std(pos, rot, DTYPE))
+        self._opts = self._opts._replace(params=params)
+
     def _image(self, detection_image) -> np.ndarray:
         model = self._opts.config.model
         if not model.needs_images:

@@ -867,6 +867,7 @@ def step(
 ) -> tuple[FilterState, StepInfo]:
     """One frame of Algorithm 1: predict, update, (re-initialise if the track is lost),
     estimate, resample if needed."""
+    frame = presets.zero_invalid(frame)  # a NaN in an invalid slot: finite gradients
     u = _update(state, frame, scene, params, config)
     if _anneals(config):
         u = lax.cond(
@@ -920,6 +921,7 @@ def step_batch(
     batch on every padded frame.  Where ``mask`` is False the returned step is not
     ``step``'s.
     """
+    frames = jax.vmap(presets.zero_invalid)(frames)
     u = jax.vmap(lambda st, fr, sc: _update(st, fr, sc, params, config))(states, frames, scenes)
     real = jnp.ones(u.num_obs.shape, bool) if mask is None else jnp.asarray(mask, bool)
     if _anneals(config):

@@ -193,6 +193,49 @@ def test_frame_gradients_match_finite_differences(model):
     np.testing.assert_array_equal(np.asarray(grad), 0.0)
 
 
+def _nan_where_invalid(frame: Frame) -> Frame:
+    """What a detector writes for a missed point: NaN pixels in the invalid slots."""
+
+    def nan(px, valid):
+        return jnp.where(valid[..., None], px, jnp.nan)
+
+    return frame._replace(
+        tail_px=nan(frame.tail_px, frame.tail_valid),
+        tip_px=nan(frame.tip_px, frame.tip_valid),
+        body_px=nan(frame.body_px, frame.body_valid),
+    )
+
+
+@pytest.mark.parametrize("model", DIFFERENTIABLE)
+def test_nan_in_invalid_slots_changes_neither_value_nor_gradient(model):
+    """A device-side frame with NaN where ``*_valid`` is False (built by hand, not by the
+    contract, which writes 0.0): the value was always finite (the terms mask with
+    ``where``) but the gradient was NaN in every parameter, ``0 * f'(NaN)``.  Now the
+    value and the gradient equal those of the same frame with finite garbage there."""
+    scene = _scene64()
+    params = default_obs_params(CFG.num_cameras, 1.0, dtype=jnp.float64)
+    c = CFG.num_cameras
+    rng = np.random.default_rng(11)
+    pose_true, _ = CASES["random0"]
+    frame = make_frame(pose_true, rng, drop=0.0)
+    valid = np.ones((c, 5), bool)
+    valid[0, 1] = False  # camera 0's tip
+    valid[1, 0] = False  # camera 1's tail
+    valid[0, 3] = False  # one body point in camera 0
+    frame = frame._replace(
+        tail_valid=jnp.asarray(valid[:, 0]),
+        tip_valid=jnp.asarray(valid[:, 1]),
+        body_valid=jnp.asarray(valid[:, 2:]),
+    )
+    pose = pose_true + np.r_[2e-4, -1e-4, 3e-4, 0.0, 0.0, 0.0]
+    x = jnp.asarray(np.r_[pose, CFG.radius_m, CFG.intrinsics[0].ravel(), [1.3] * c])
+    v_ref, g_ref = _value_and_grad(x, frame, scene, params, model)
+    v_nan, g_nan = _value_and_grad(x, _nan_where_invalid(frame), scene, params, model)
+    assert np.all(np.isfinite(np.asarray(g_ref)))
+    assert float(v_nan) == float(v_ref)
+    np.testing.assert_array_equal(np.asarray(g_nan), np.asarray(g_ref))
+
+
 # --------------------------------------------------------------------------- marginal
 
 
@@ -214,17 +257,24 @@ def _small_filter(num_frames=4, num_particles=64, sigma_px=1.0, seed=0):
 def test_log_marginal_likelihood_gradient_without_resampling_matches_fd():
     """Without resampling (ess_threshold 0) the estimate is a smooth function of the
     parameters for a fixed key (reparameterised motion noise), so its gradient must equal
-    central differences exactly; with resampling it must at least be finite."""
+    central differences exactly; with resampling it must at least be finite, and the same
+    whether a missed point's slot holds the contract's 0 or NaN (a frame built by hand:
+    before ``presets.zero_invalid`` that made the score NaN in every parameter)."""
     _, config, prior, frames, scene, params = _small_filter()
+    body_valid = np.asarray(frames.body_valid).copy()
+    body_valid[1, 0, 2] = False
+    tip_valid = np.asarray(frames.tip_valid).copy()
+    tip_valid[2, 1] = False
+    frames = frames._replace(tip_valid=jnp.asarray(tip_valid), body_valid=jnp.asarray(body_valid))
     key = jax.random.key(1)
     no_resample = dataclasses.replace(config, ess_threshold=0.0)
 
-    def lml(theta, cfg):
+    def lml(theta, cfg, fr=frames):
         p = params._replace(
             motion_std=jnp.exp(theta[1]) * jnp.asarray([1e-4] * 3 + [1e-3] * 3),
             obs=params.obs._replace(sigma_px=jnp.full((2,), jnp.exp(theta[0]))),
         )
-        return log_marginal_likelihood(p, prior, frames, scene, cfg, key)
+        return log_marginal_likelihood(p, prior, fr, scene, cfg, key)
 
     f = jax.jit(functools.partial(lml, cfg=no_resample))
     theta = jnp.asarray([np.log(1.2), 0.0])
@@ -233,8 +283,11 @@ def test_log_marginal_likelihood_gradient_without_resampling_matches_fd():
     fd = np.array([(f(theta + h * e) - f(theta - h * e)) / (2 * h) for e in np.eye(2)])
     assert np.all(np.isfinite(grad))
     np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-6)
-    g_res = jax.jit(jax.grad(functools.partial(lml, cfg=config)))(theta)
-    assert np.all(np.isfinite(np.asarray(g_res)))
+    g_fn = jax.jit(jax.grad(functools.partial(lml, cfg=config)))
+    g_res = np.asarray(g_fn(theta, fr=frames))
+    assert np.all(np.isfinite(g_res))
+    g_nan = np.asarray(g_fn(theta, fr=jax.vmap(_nan_where_invalid)(frames)))
+    np.testing.assert_array_equal(g_nan, g_res)
 
 
 # --------------------------------------------------------------------------- refinement

@@ -442,6 +442,70 @@ def test_tracker_reset_to_a_new_pose_or_to_the_automatic_start():
         np.testing.assert_array_equal(tracker.update(det, act).pose, auto.update(det, act).pose)
 
 
+def test_tracker_set_noise_takes_effect_at_the_next_update_without_compiling():
+    """``set_noise`` mid-stream: the next update is the functional step of the kept cloud
+    with the new noise (an independent call of ``api._online_step``), nothing traces or
+    compiles, and set before the first update it equals a tracker built with that noise.
+    Bad values are refused by name and leave the noise as it was."""
+    sim = simulate(scene="paper", motion="moving", num_frames=6, seed=5, include_init_pose=True)
+    seq = sim.sequence
+    tracker = jn.Tracker(seq, num_particles=128, seed=2)
+    tracker.warmup()
+    for t in range(3):
+        tracker.update(contract.frame_detections(seq, t), seq.actions[t])
+    before = tracker.noise
+    with pytest.raises(ValueError, match=r"^pixel_sigma: expected finite values > 0"):
+        tracker.set_noise(pixel_sigma=-1.0)
+    with pytest.raises(ValueError, match=r"^pixel_sigma: expected a scalar or one value"):
+        tracker.set_noise(pixel_sigma=[1.0, 2.0, 3.0])
+    with pytest.raises(ValueError, match=r"^motion_std: "):
+        tracker.set_noise(motion_std=(1e-4,))
+    with pytest.raises(ValueError, match=r"^obs_params.outlier_prob: "):
+        tracker.set_noise(obs_params=before.obs._replace(outlier_prob=1.5))
+    with pytest.raises(ValueError, match=r"^pixel_sigma: expected None when obs_params"):
+        tracker.set_noise(pixel_sigma=2.0, obs_params=before.obs)
+    jax.tree_util.tree_map(np.testing.assert_array_equal, tracker.noise, before)
+
+    events = []
+
+    def listen(name, seconds, **kwargs):
+        if name in _COMPILE_EVENTS:
+            events.append(name)
+
+    det, act = contract.frame_detections(seq, 3), seq.actions[3]
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        tracker.set_noise(pixel_sigma=[2.0, 1.5], motion_std=(3e-4, 4e-3))
+        kept, kept_too = tracker.state, tracker.state  # copies: the step donates its state
+        got = tracker.update(det, act)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    assert events == []
+    np.testing.assert_array_equal(np.asarray(tracker.noise.obs.sigma_px), [2.0, 1.5])
+    np.testing.assert_allclose(np.asarray(tracker.noise.motion_std), [3e-4] * 3 + [4e-3] * 3)
+    assert float(tracker.noise.obs.outlier_prob) == float(before.obs.outlier_prob)
+    _, _, frame = tracker._frame(det, act)
+    want_params = before._replace(
+        motion_std=jnp.asarray([3e-4] * 3 + [4e-3] * 3, jnp.float32),
+        obs=before.obs._replace(sigma_px=jnp.asarray([2.0, 1.5], jnp.float32)),
+    )
+    _, packed = api._online_step(kept, frame, tracker._scene, want_params, tracker._opts.config)
+    want = np.asarray(packed, np.float64)
+    np.testing.assert_array_equal(got.pose, want[:6])
+    np.testing.assert_array_equal(got.pose_cov.ravel(), want[6:42])
+    assert got.log_evidence == want[43]
+    # The same step of the same cloud with the old noise: another evidence.
+    _, old = api._online_step(kept_too, frame, tracker._scene, before, tracker._opts.config)
+    assert float(np.asarray(old, np.float64)[43]) != got.log_evidence
+
+    fresh = jn.Tracker(seq, num_particles=128, seed=2, pixel_sigma=1.7, motion_std=(2e-4, 2e-3))
+    early = jn.Tracker(seq, num_particles=128, seed=2)
+    early.set_noise(pixel_sigma=1.7, motion_std=(2e-4, 2e-3))
+    for t in range(3):
+        d, a = contract.frame_detections(seq, t), seq.actions[t]
+        np.testing.assert_array_equal(early.update(d, a).pose, fresh.update(d, a).pose)
+
+
 # ----------------------------------------------------------------------------- bad frames
 
 

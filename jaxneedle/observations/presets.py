@@ -96,7 +96,29 @@ class Features(NamedTuple):
     nccs: nccs.NccFeatures | None
 
 
+def zero_invalid(frame: Frame) -> Frame:
+    """The frame with every pixel whose ``*_valid`` is False set to 0.
+
+    The terms mask invalid points with ``jnp.where``, which keeps the value finite but
+    not the gradient: ``d where(False, f(NaN), 0)`` is ``0 * f'(NaN) = NaN``.  A NaN left
+    in an invalid slot (a detector's "not found") would make ``jax.grad`` of the
+    log-likelihood NaN with respect to every parameter.  The host-side contract already
+    writes 0.0 there; this covers device-side frames built by hand.  Cheap: the frame is
+    not batched over particles, so it runs once per frame, not per particle.
+    """
+
+    def keep(px, valid):
+        return jnp.where(valid[..., None], px, jnp.zeros((), px.dtype))
+
+    return frame._replace(
+        tail_px=keep(frame.tail_px, frame.tail_valid),
+        tip_px=keep(frame.tip_px, frame.tip_valid),
+        body_px=keep(frame.body_px, frame.body_valid),
+    )
+
+
 def prepare(model: ObservationModel, frame: Frame, scene: Scene, params: ObsParams) -> Features:
+    frame = zero_invalid(frame)
     body_px, body_valid = frame.body_px, frame.body_valid
     if model.tip_as_body:
         body_px = jnp.concatenate([body_px, frame.tip_px[:, None]], axis=1)
@@ -144,6 +166,7 @@ def log_likelihood(
     params: ObsParams,
 ) -> Array:
     """log p(o_t | pose) for ONE particle (position (3,), rotation matrix (3, 3))."""
+    frame = zero_invalid(frame)
     view = needle_view(position, rotation, scene)
     ll = jnp.zeros((), position.dtype)
     if model.tail:
