@@ -249,8 +249,8 @@ def make_options(
     ``reinit_after``: re-initialise from the detections after this many consecutive
     inconsistent frames (``jaxneedle.filter.STATUS_INCONSISTENT``); 0 disables it; None:
     ``DEFAULT_REINIT_AFTER`` for outlier-robust models, else 0.  ``keypoint_check``:
-    run the frame-level keypoint test of outlier-robust models
-    (``filter.FilterConfig.keypoint_check``).
+    run the frame-level keypoint test and the evidence-shift test of outlier-robust
+    models (``filter.FilterConfig.keypoint_check`` and ``shift_check``).
     """
     model = presets.get_model(model)
     num_particles = _check_int("num_particles", num_particles, 1)
@@ -269,6 +269,7 @@ def make_options(
         ess_threshold=float(ess_threshold),
         reinit_after=reinit_after,
         keypoint_check=bool(keypoint_check),
+        shift_check=bool(keypoint_check),
         inconsistency_nats=nats,
         inconsistent_ess_floor=0.0 if model.robust else INCONSISTENT_ESS_FLOOR,
         anneal_below=ANNEAL_BELOW,
@@ -455,9 +456,13 @@ def track(
         outlier-robust ``robust`` preset, 0 for the others (see ``DEFAULT_REINIT_AFTER``).
       keypoint_check: for outlier-robust models, flag a frame whose tail or tip the
         cloud explains in none of the cameras that see it (status bit
-        ``STATUS_KEYPOINTS_UNEXPLAINED``, ``filter.keypoints_unexplained``); it counts
-        toward ``reinit_after``.  False turns the test off (with detections much noisier
-        than ``pixel_sigma`` it fires on chance deviations).  Other models never run it.
+        ``STATUS_KEYPOINTS_UNEXPLAINED``, ``filter.keypoints_unexplained``), and frames
+        while the evidence deficit stays above the track's own level (status bit
+        ``STATUS_EVIDENCE_SHIFT``, ``filter.shift_test``: a CUSUM that catches a
+        regrasp turning the cloud to a wrong pose); both count toward
+        ``reinit_after``.  False turns both tests off (with detections much noisier
+        than ``pixel_sigma`` the keypoint test fires on chance deviations).  Other
+        models never run them.
 
     Returns:
       A ``TrackResult`` (the contract's result fields).

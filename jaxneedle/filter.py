@@ -47,6 +47,11 @@ STATUS_ANNEALED = 128
 #: frame's tail and tip detections are (at least two; ``keypoints_unexplained``).  Such a
 #: frame is also flagged ``STATUS_INCONSISTENT``.
 STATUS_KEYPOINTS_UNEXPLAINED = 256
+#: ``robust`` models: the frame's evidence deficit has stayed above the track's own level
+#: for long enough (a one-sided CUSUM, ``shift_test``): the cloud explains the frames
+#: worse than it did, as after a regrasp that turned it to a wrong pose.  Such a frame is
+#: also flagged ``STATUS_INCONSISTENT``.
+STATUS_EVIDENCE_SHIFT = 512
 
 #: Each status bit's name in reports (``status_counts``, the CLI's ``track`` summary).
 STATUS_NAMES: dict[int, str] = {
@@ -59,6 +64,7 @@ STATUS_NAMES: dict[int, str] = {
     STATUS_INCONSISTENT: "inconsistent",
     STATUS_ANNEALED: "annealed",
     STATUS_KEYPOINTS_UNEXPLAINED: "keypoints_unexplained",
+    STATUS_EVIDENCE_SHIFT: "evidence_shift",
 }
 
 
@@ -108,6 +114,15 @@ class FilterConfig:
     #: ``inconsistency_nats``.  Outliers that strike one detection at a time do not trip
     #: it.  No effect on non-robust models (their deficit is not capped).
     keypoint_check: bool = True
+    #: Track-loss detection for outlier-robust models, with ``keypoint_check``: also flag
+    #: a frame (``STATUS_EVIDENCE_SHIFT`` and ``STATUS_INCONSISTENT``) while the frame's
+    #: evidence deficit stays above the track's own level (a CUSUM, ``shift_test``).  A
+    #: regrasp can turn the cloud to a wrong pose that explains the keypoints well enough
+    #: and costs 2-4 nats per observation where the tracked needle cost 0.5-1: under the
+    #: single-frame threshold (8), but a lasting change.  Mis-specified noise or many
+    #: outliers raise the deficit from the first frame on, which the test learns as the
+    #: track's level.
+    shift_check: bool = True
     #: Tempered update of an inconsistent frame: on a frame flagged
     #: ``STATUS_INCONSISTENT``, the likelihood is raised to the largest power beta <= 1
     #: that keeps the ESS at least this fraction of the prediction's (adaptive tempering
@@ -196,6 +211,9 @@ class FilterState(NamedTuple):
     #: (6, 6) regularisation jitter owed from the last resampling (zeros if none): the
     #: next prediction adds N(0, jitter_cov) to the motion noise (see FilterConfig).
     jitter_cov: Array | None = None
+    #: (4,) the evidence-shift test's statistics (``shift_test``): frames seen, the
+    #: deficit's level and scale (nats per observation) and the CUSUM; zeros at the start.
+    shift_stats: Array | None = None
 
 
 class StepInfo(NamedTuple):
@@ -266,6 +284,7 @@ def init(key: Array, prior: Prior, config: FilterConfig) -> FilterState:
         key=key,
         lost_frames=jnp.zeros((), jnp.int32),
         jitter_cov=jnp.zeros((6, 6), positions.dtype),
+        shift_stats=jnp.zeros((4,), positions.dtype),
     )
 
 
@@ -434,6 +453,57 @@ def keypoints_unexplained(
 KEYPOINT_RESEED_MAX_RAD = 0.25 * np.pi
 
 
+#: The evidence-shift test (``shift_test``): frames that set the track's level (running
+#: mean) before the test runs; the level's and the scale's exponential forgetting per
+#: in-control frame; the CUSUM's allowance and alarm threshold, in scales; the CUSUM's
+#: cap (so that it falls back under the threshold within a few frames of the shift's
+#: end); the smallest scale (nats per observation).  Chosen on the deficit series of
+#: `robust` runs of the `paper` scene (60 frames, N = 300; README, Reliability): no alarm
+#: on clean runs, with sigma 2 and 3 px tracked at 1, or with 30 % outliers (48 runs);
+#: alarms on the frames after a regrasp while the cloud sits at a wrong pose.
+SHIFT_WARMUP_FRAMES = 10
+SHIFT_FORGET = 0.05
+SHIFT_ALLOWANCE = 1.5
+SHIFT_ALARM = 8.0
+SHIFT_CAP = 12.0
+SHIFT_MIN_SCALE = 0.2
+
+
+def shift_test(stats: Array, deficit: Array, num_obs: Array) -> tuple[Array, Array]:
+    """One frame of the evidence-shift test: (new stats (4,), alarm () bool).
+
+    ``stats`` = [frames, level, scale, cusum].  The first ``SHIFT_WARMUP_FRAMES`` frames
+    with detections set the level (mean deficit) and the scale (mean absolute deviation).
+    Then a one-sided CUSUM of the standardised excess,
+    ``S = clip(S + (deficit - level) / scale - SHIFT_ALLOWANCE, 0, SHIFT_CAP)``, alarms
+    while ``S > SHIFT_ALARM`` on the frames whose own excess is above the allowance;
+    level and scale follow the deficit (forgetting ``SHIFT_FORGET``) only while ``S``
+    is 0, so a lasting shift does not become the level.  A frame without detections
+    changes nothing; an infinite deficit (a weight collapse) drives ``S`` to its cap.
+    """
+    count, level, scale, cusum = stats[0], stats[1], stats[2], stats[3]
+    seen = num_obs > 0
+    d = jnp.where(jnp.isfinite(deficit), deficit, jnp.asarray(1e6, deficit.dtype))
+    warm = count < SHIFT_WARMUP_FRAMES
+    n = count + 1.0
+    z = (d - level) / jnp.maximum(scale, SHIFT_MIN_SCALE)
+    new_cusum = jnp.where(warm, 0.0, jnp.clip(cusum + z - SHIFT_ALLOWANCE, 0.0, SHIFT_CAP))
+    rate = jnp.where(warm, 1.0 / n, jnp.where(new_cusum == 0.0, SHIFT_FORGET, 0.0))
+    d_level = jnp.minimum(d, level + 10.0 * scale + 10.0)  # a collapse: a bounded step
+    new_level = level + rate * (d_level - level)
+    new_scale = scale + rate * (jnp.abs(d_level - new_level) - scale)
+    new = jnp.stack([n, new_level, new_scale, new_cusum]).astype(stats.dtype)
+    # Only a frame that is itself above the allowance: once the deficit is back at the
+    # level (a tail/tip swap that ended), the decaying CUSUM no longer flags frames.
+    alarm = seen & ~warm & (new_cusum > SHIFT_ALARM) & (z > SHIFT_ALLOWANCE)
+    return jnp.where(seen, new, stats), alarm
+
+
+def _checks_shift(config: FilterConfig) -> bool:
+    """Whether the evidence-shift test (``FilterConfig.shift_check``) runs."""
+    return config.shift_check and _checks_keypoints(config)
+
+
 def _checks_keypoints(config: FilterConfig) -> bool:
     """Whether the frame-level keypoint test (``FilterConfig.keypoint_check``) runs."""
     m = config.model
@@ -453,6 +523,7 @@ def _reseed(
     config: FilterConfig,
     num_obs: Array,
     keypoints_off: Array,
+    shifted: Array,
 ) -> tuple[Array, Array, Array, Array]:
     """Sensor resetting (Lenser & Veloso 2000): replace the lowest-weight particles by
     draws from ``prior_from_frame`` of this frame's detections, which share equally the
@@ -481,8 +552,9 @@ def _reseed(
     # the robust model too; (2) the best re-seeded particle explains the frame about as
     # well as a tracked needle does (clean frames: 0.5-2 nats per observation; here at
     # most half the flag threshold); (3) the re-seeded cloud beats the old one.  Where the
-    # keypoint test runs (``keypoints_unexplained``, robust models), a frame it flagged
-    # also counts as lost for (1) (with the re-seeded particles gated, below), and every
+    # keypoint test runs (``keypoints_unexplained``, robust models), a frame it or the
+    # evidence-shift test (``shift_test``) flagged also counts as lost for (1) (with the
+    # re-seeded particles gated, below), and every
     # re-seed, whatever asked for it, needs re-seeded particles that explain the keypoints.
     rmodel = dataclasses.replace(config.model, robust=True)
     rref = reference_log_likelihood(frame, scene, params.obs, rmodel)
@@ -508,7 +580,9 @@ def _reseed(
         best_old = quats[fastmath.first_argmax(joint_log_weight)]
         angle = jax.vmap(so3.angle_between, (0, None))(new_quat, best_old)
         near = angle <= KEYPOINT_RESEED_MAX_RAD
-        gated = keypoints_off & ~old_lost
+        # The evidence-shift test's alarm (a lasting shift, the old cloud still explaining
+        # the frame under the threshold) is gated the same way.
+        gated = (keypoints_off | shifted) & ~old_lost
         any_near = jnp.any(near)
         fill = resampling.get_resampler(config.resampling)(
             jax.random.fold_in(key, 1), jnp.where(near | ~any_near, 0.0, -jnp.inf)
@@ -517,7 +591,7 @@ def _reseed(
         new_pos, new_quat = new_pos[pick], new_quat[pick]
         new_ll, new_rll = new_ll[pick], new_rll[pick]
         gate_ok = ~gated | any_near
-        old_lost |= keypoints_off
+        old_lost |= keypoints_off | shifted
     new_evidence = logsumexp(new_ll) - jnp.log(n_new)  # log mean likelihood
     # The new particles already are draws from (an approximation of) p(x | o_t): they
     # share their mass, (n_new / n) times their mean likelihood, equally; weighting each
@@ -546,6 +620,7 @@ def _reseed(
 
 def _consistency(
     lost_frames: Array,
+    shift_stats: Array,
     log_z: Array,
     num_obs: Array,
     keypoints_off: Array,
@@ -553,21 +628,26 @@ def _consistency(
     scene: Scene,
     params: FilterParams,
     config: FilterConfig,
-) -> tuple[Array, Array]:
-    """The track-loss test: (updated consecutive-inconsistent counter, inconsistent).
+) -> tuple[Array, Array, Array, Array]:
+    """The track-loss test: (updated consecutive-inconsistent counter, inconsistent,
+    evidence-shift alarm, updated shift statistics).
 
     ``log_z`` is the frame's log-evidence (-inf on a weight collapse); ``keypoints_off``
     the keypoint test's verdict (``keypoints_unexplained``; False where it does not
     run).  Frames without detections leave the counter as it is.
     """
     lost_frames = jnp.asarray(lost_frames, jnp.int32)
+    no_alarm = jnp.zeros((), bool)
     if not has_reference(config.model):
-        return lost_frames, jnp.zeros((), bool)
+        return lost_frames, no_alarm, no_alarm, shift_stats
     reference = reference_log_likelihood(frame, scene, params.obs, config.model)
     deficit = evidence_deficit(lax.stop_gradient(log_z), reference, num_obs)
-    inconsistent = (num_obs > 0) & ((deficit > config.inconsistency_nats) | keypoints_off)
+    shifted = no_alarm
+    if _checks_shift(config):
+        shift_stats, shifted = shift_test(shift_stats, deficit, num_obs)
+    inconsistent = (num_obs > 0) & ((deficit > config.inconsistency_nats) | keypoints_off | shifted)
     lost_frames = jnp.where(inconsistent, lost_frames + 1, jnp.where(num_obs > 0, 0, lost_frames))
-    return lost_frames, inconsistent
+    return lost_frames, inconsistent, shifted, shift_stats
 
 
 class _Updated(NamedTuple):
@@ -588,6 +668,8 @@ class _Updated(NamedTuple):
     lost_frames: Array
     inconsistent: Array
     keypoints_off: Array  # the keypoint test flagged the frame (``keypoints_unexplained``)
+    shifted: Array  # the evidence-shift test alarmed (``shift_test``)
+    shift_stats: Array  # (4,) the next state's shift statistics
     reinit: Array
     annealed: Array
     key: Array  # the next state's key
@@ -621,8 +703,16 @@ def _update(
         keypoints_off = keypoints_unexplained(
             *lax.stop_gradient((positions, quats, lw_prev)), frame, scene, params.obs, config.model
         )
-    lost_frames, inconsistent = _consistency(
-        state.lost_frames, log_z, num_obs, keypoints_off, frame, scene, params, config
+    lost_frames, inconsistent, shifted, shift_stats = _consistency(
+        state.lost_frames,
+        state.shift_stats,
+        log_z,
+        num_obs,
+        keypoints_off,
+        frame,
+        scene,
+        params,
+        config,
     )
     ess_full = resampling.ess(lw)
     ess = ess_full
@@ -653,6 +743,8 @@ def _update(
         lost_frames=lost_frames,
         inconsistent=inconsistent,
         keypoints_off=keypoints_off & inconsistent,
+        shifted=shifted,
+        shift_stats=shift_stats,
         reinit=jnp.zeros((), bool),
         annealed=jnp.zeros((), bool),
         key=key,
@@ -764,6 +856,7 @@ def _apply_anneal(
         ess=resampling.ess(lw),
         inconsistent=jnp.zeros((), bool),
         keypoints_off=jnp.zeros((), bool),
+        shifted=jnp.zeros((), bool),
         lost_frames=jnp.zeros((), jnp.int32),
         annealed=jnp.ones((), bool),
     )
@@ -779,6 +872,9 @@ def _apply_anneal(
         explained &= ~keypoints_unexplained(
             *lax.stop_gradient((pos, quat, lw)), frame, scene, params.obs, config.model
         )
+    # A lasting evidence shift is a verdict on the track, not on this frame's prediction:
+    # the annealed cloud fits the frame as well as any (it turned to the wrong pose).
+    explained &= ~u.shifted
     keep = ~u.inconsistent | explained
     return jax.tree_util.tree_map(lambda a, b: jnp.where(keep, a, b), new, u)
 
@@ -804,8 +900,12 @@ def _apply_reseed(
         config,
         u.num_obs,
         u.keypoints_off,
+        u.shifted,
     )
+    # An accepted re-seed starts the CUSUM again (the level and scale stay: the track's).
+    restart = u.shift_stats.at[3].set(0.0)
     return u._replace(
+        shift_stats=jnp.where(accept, restart, u.shift_stats),
         positions=positions,
         quats=quats,
         log_weight=lw,
@@ -847,6 +947,7 @@ def _finish(u: _Updated, config: FilterConfig) -> tuple[FilterState, StepInfo]:
         | jnp.where(u.inconsistent, STATUS_INCONSISTENT, 0)
         | jnp.where(u.annealed, STATUS_ANNEALED, 0)
         | jnp.where(u.keypoints_off, STATUS_KEYPOINTS_UNEXPLAINED, 0)
+        | jnp.where(u.shifted & u.inconsistent, STATUS_EVIDENCE_SHIFT, 0)
     ).astype(jnp.int32)
     info = StepInfo(
         pose=est.pose,
@@ -858,7 +959,7 @@ def _finish(u: _Updated, config: FilterConfig) -> tuple[FilterState, StepInfo]:
         status=status,
         num_observations=u.num_obs.astype(jnp.int32),
     )
-    state = FilterState(positions, quats, lw, u.key, u.lost_frames, jitter_cov)
+    state = FilterState(positions, quats, lw, u.key, u.lost_frames, jitter_cov, u.shift_stats)
     return state, info
 
 
@@ -950,12 +1051,15 @@ def step_batch(
 
 
 def _complete(state: FilterState) -> FilterState:
-    """A state built by hand without ``jitter_cov`` gets zeros (nothing owed), so that a
-    scan's carry keeps one structure."""
-    if state.jitter_cov is not None:
-        return state
+    """A state built by hand without ``jitter_cov`` or ``shift_stats`` gets zeros (nothing
+    owed, no frame seen), so that a scan's carry keeps one structure."""
     lead = state.position.shape[:-2]  # () or (B,)
-    return state._replace(jitter_cov=jnp.zeros(lead + (6, 6), state.position.dtype))
+    dtype = state.position.dtype
+    if state.jitter_cov is None:
+        state = state._replace(jitter_cov=jnp.zeros(lead + (6, 6), dtype))
+    if state.shift_stats is None:
+        state = state._replace(shift_stats=jnp.zeros(lead + (4,), dtype))
+    return state
 
 
 def run(

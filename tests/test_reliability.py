@@ -175,6 +175,54 @@ def test_consistency_flag_is_quiet_on_clean_runs(clean_runs):
     assert np.quantile(deficits, 0.99) < 0.5 * pf.FilterConfig.inconsistency_nats
 
 
+def _shift_run(deficits, num_obs=None):
+    """Feed ``shift_test`` a deficit series; (stats after each frame, alarms)."""
+    stats = jnp.zeros((4,), jnp.float32)
+    out, alarms = [], []
+    for t, d in enumerate(deficits):
+        n = 10 if num_obs is None else num_obs[t]
+        stats, alarm = pf.shift_test(stats, jnp.float32(d), jnp.int32(n))
+        out.append(np.asarray(stats, np.float64))
+        alarms.append(bool(alarm))
+    return np.asarray(out), np.asarray(alarms)
+
+
+def test_shift_test_warms_up_then_alarms_on_a_lasting_shift_only():
+    """The CUSUM by hand: ten frames at 1.0 set the level 1 and the scale 0 (the floor
+    ``SHIFT_MIN_SCALE`` then applies); a shift to 1 + 3 floors adds 3 - 1.5 = 1.5 per
+    frame (alarm once above 8: the sixth frame), up to the cap 12; back at the level it
+    falls by 1.5 per frame, and flags nothing.  The level does not follow while the
+    CUSUM is above 0.  A frame without detections changes nothing; a collapse (inf)
+    drives it to the cap without making the level infinite."""
+    assert pf.SHIFT_WARMUP_FRAMES == 10 and pf.SHIFT_MIN_SCALE == np.float32(0.2)
+    high = 1.0 + 3.0 * 0.2
+    series = [1.0] * 10 + [high] * 9 + [1.0] * 3
+    stats, alarms = _shift_run(series)
+    np.testing.assert_allclose(stats[9], [10.0, 1.0, 0.0, 0.0], atol=1e-6)
+    cusum = stats[:, 3]
+    np.testing.assert_allclose(
+        cusum[10:19], [1.5, 3.0, 4.5, 6.0, 7.5, 9.0, 10.5, 12.0, 12.0], atol=1e-4
+    )
+    np.testing.assert_allclose(cusum[19:22], [10.5, 9.0, 7.5], atol=1e-4)
+    # Alarms on the shifted frames past 8 only; the decaying CUSUM flags no frame back
+    # at the level.
+    np.testing.assert_array_equal(np.flatnonzero(alarms), np.arange(15, 19))
+    np.testing.assert_allclose(stats[10:, 1], 1.0, atol=1e-6)  # the level stayed
+    # Small excursions (under the allowance) never alarm, and the level follows them.
+    stats, alarms = _shift_run([1.0] * 10 + [1.2, 0.9, 1.25, 0.8] * 10)
+    assert not alarms.any() and np.all(stats[:, 3] < pf.SHIFT_ALARM)
+    # No detections: the statistics are kept as they were, no alarm.
+    stats, alarms = _shift_run([1.0] * 12 + [50.0], num_obs=[10] * 12 + [0])
+    np.testing.assert_array_equal(stats[-1], stats[-2])
+    assert not alarms.any()
+    # A collapse after the warm-up: the cap at once, the level finite and unchanged.
+    stats, alarms = _shift_run([1.0] * 10 + [np.inf])
+    assert alarms[-1] and stats[-1, 3] == pf.SHIFT_CAP and stats[-1, 1] == 1.0
+    # A collapse during the warm-up: a bounded step of the level, no alarm.
+    stats, alarms = _shift_run([1.0] * 3 + [np.inf])
+    assert np.all(np.isfinite(stats)) and not alarms.any()
+
+
 def test_reference_is_the_zero_residual_peak_of_2pt_em():
     """ref - log p(o | true pose) = chi^2 / 2 for 2pt+em (Gaussian terms): check the
     mean of the chi-square per residual coordinate against its sampling bounds."""
@@ -316,10 +364,12 @@ def test_keypoint_flag_in_one_robust_step(step_setup):
     # 2pt+em has no keypoint test (its deficit is not capped): the flag never appears.
     assert not pf._checks_keypoints(api.make_options(2, "2pt+em", N).config)
     cfg = api.make_options(2, "robust", N).config
-    assert pf._checks_keypoints(cfg)
+    assert pf._checks_keypoints(cfg) and pf._checks_shift(cfg)
     assert not pf._checks_keypoints(dataclasses.replace(cfg, keypoint_check=False))
+    assert not pf._checks_shift(dataclasses.replace(cfg, shift_check=False))
+    assert not pf._checks_shift(api.make_options(2, "2pt+em", N).config)
     off = api.make_options(2, "robust", N, keypoint_check=False).config
-    assert off == dataclasses.replace(cfg, keypoint_check=False)
+    assert off == dataclasses.replace(cfg, keypoint_check=False, shift_check=False)
     tracker = api.Tracker(seq, model="robust", num_particles=N, keypoint_check=False)
     assert tracker._opts.config == off
 
@@ -327,18 +377,26 @@ def test_keypoint_flag_in_one_robust_step(step_setup):
 def test_small_regrasp_is_recovered_and_a_tail_tip_swap_is_flagged(fault_runs):
     """The simulator's default jump (1.5 mm, 0.25 rad): the robust mixture explained the
     moved tip as an outlier and stayed about 2-3 mm and 13-20 deg off, unflagged, before
-    the keypoint test.  A swap is flagged on its frames and not re-seeded (the needle
-    turned over explains it as well, but lies pi away)."""
-    sim = _sim(Faults(jump_frame=JUMP))
-    r = _track(sim.sequence)
-    _assert_finite_result(r)
-    kp = np.flatnonzero(r.status & pf.STATUS_KEYPOINTS_UNEXPLAINED)
-    reinit = np.flatnonzero(r.status & pf.STATUS_REINITIALISED)
-    assert kp.size and JUMP <= kp[0] <= JUMP + 2, kp
-    assert reinit.size and reinit[0] <= JUMP + 12, reinit
-    err = pose_errors(r.pose, sim.sequence.gt_pose)
-    assert np.max(err["position_mm"][-20:]) < 1.5
-    assert np.max(err["rotation_deg"][-20:]) < 5.0
+    the keypoint test.  In sequence 4 the keypoint test flags only the jump frame and the
+    next: the annealed update then turns the cloud to a wrong pose (3.3 mm and 13.8 deg
+    off) that explains the keypoints, and only the evidence-shift test (a CUSUM of the
+    deficit) keeps the frames flagged until the re-seed.  A swap is flagged on its frames
+    and not re-seeded (the needle turned over explains it as well, but lies pi away)."""
+    for seed in (1, 4):
+        sim = _sim(Faults(jump_frame=JUMP), seed=seed)
+        r = _track(sim.sequence)
+        _assert_finite_result(r)
+        kp = np.flatnonzero(r.status & pf.STATUS_KEYPOINTS_UNEXPLAINED)
+        reinit = np.flatnonzero(r.status & pf.STATUS_REINITIALISED)
+        assert kp.size and JUMP <= kp[0] <= JUMP + 2, (seed, kp)
+        assert reinit.size and reinit[0] <= JUMP + 12, (seed, reinit)
+        err = pose_errors(r.pose, sim.sequence.gt_pose)
+        assert np.max(err["position_mm"][-20:]) < 1.5, seed
+        assert np.max(err["rotation_deg"][-20:]) < 5.0, seed
+        if seed == 4:
+            shifted = np.flatnonzero(r.status & pf.STATUS_EVIDENCE_SHIFT)
+            assert shifted.size and JUMP <= shifted[0] <= reinit[0], (shifted, reinit)
+            assert not np.any(r.status[:JUMP] & pf.STATUS_EVIDENCE_SHIFT)
     _, swap = fault_runs["swap"]
     swapped = np.zeros(T, bool)
     swapped[20:30] = True
