@@ -817,6 +817,7 @@ def test_track_warns_when_the_flags_say_the_track_is_lost(files, capsys, monkeyp
         "inconsistent": 2,
         "annealed": 0,
         "keypoints_unexplained": 0,
+        "evidence_shift": 0,
     }
     lines = err.splitlines()
     assert len(lines) == 3, err
