@@ -118,7 +118,7 @@ class FilterConfig:
     #: a frame (``STATUS_EVIDENCE_SHIFT`` and ``STATUS_INCONSISTENT``) while the frame's
     #: evidence deficit stays above the track's own level (a CUSUM, ``shift_test``).  A
     #: regrasp can turn the cloud to a wrong pose that explains the keypoints well enough
-    #: and costs 2-4 nats per observation where the tracked needle cost 0.5-1: under the
+    #: and costs 2-5 nats per observation where the tracked needle cost 0.5-1: under the
     #: single-frame threshold (8), but a lasting change.  Mis-specified noise or many
     #: outliers raise the deficit from the first frame on, which the test learns as the
     #: track's level.
