@@ -273,13 +273,3 @@ def _enable_compilation_cache() -> None:
 
 
 _enable_compilation_cache()
-
-
-#: The modules with the suite's longest tests (each minutes on 2 cores: notebooks run by a
-#: kernel, multi-device subprocesses), collected first: under ``-n 2`` the run's last
-#: minutes were otherwise one worker finishing them while the other idled.
-_LONG_FIRST = ("test_notebooks.py", "test_sharding.py")
-
-
-def pytest_collection_modifyitems(config, items):
-    items.sort(key=lambda item: 0 if item.path.name in _LONG_FIRST else 1)  # stable

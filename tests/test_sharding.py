@@ -94,10 +94,7 @@ _SCRIPT = textwrap.dedent(
 
 def _run_script(script: str, num_devices: int) -> dict:
     env = dict(os.environ)
-    # Keep the suite's compile-time flags (tests/conftest.py) and add the device count:
-    # without them the subprocess compiled with XLA's slower defaults.
-    flags = os.environ.get("XLA_FLAGS", "")
-    env["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={num_devices}".strip()
+    env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={num_devices}"
     env["JAX_PLATFORMS"] = "cpu"
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
     try:
