@@ -490,13 +490,18 @@ def test_tracker_set_noise_takes_effect_at_the_next_update_without_compiling():
         obs=before.obs._replace(sigma_px=jnp.asarray([2.0, 1.5], jnp.float32)),
     )
     _, packed = api._online_step(kept, frame, tracker._scene, want_params, tracker._opts.config)
-    want = np.asarray(packed, np.float64)
-    np.testing.assert_array_equal(got.pose, want[:6])
-    np.testing.assert_array_equal(got.pose_cov.ravel(), want[6:42])
-    assert got.log_evidence == want[43]
+
+    def unpack(vector):  # the Tracker's own layout of the packed step info
+        v = np.asarray(vector, np.float64)
+        return {name: v[a:b] for name, a, b in api._PACKED_INFO}
+
+    want = unpack(packed)
+    np.testing.assert_array_equal(got.pose, want["pose"])
+    np.testing.assert_array_equal(got.pose_cov.ravel(), want["pose_cov"])
+    assert got.log_evidence == float(want["log_evidence"][0])
     # The same step of the same cloud with the old noise: another evidence.
     _, old = api._online_step(kept_too, frame, tracker._scene, before, tracker._opts.config)
-    assert float(np.asarray(old, np.float64)[43]) != got.log_evidence
+    assert float(unpack(old)["log_evidence"][0]) != got.log_evidence
 
     fresh = jn.Tracker(seq, num_particles=128, seed=2, pixel_sigma=1.7, motion_std=(2e-4, 2e-3))
     early = jn.Tracker(seq, num_particles=128, seed=2)
