@@ -243,6 +243,7 @@ def make_options(
     obs_params: ObsParams | None = None,
     reinit_after: int | None = None,
     keypoint_check: bool = True,
+    shift_check: bool = True,
 ) -> Options:
     """Validate the user's options (host side) and build config and parameters.
 
@@ -250,7 +251,9 @@ def make_options(
     inconsistent frames (``jaxneedle.filter.STATUS_INCONSISTENT``); 0 disables it; None:
     ``DEFAULT_REINIT_AFTER`` for outlier-robust models, else 0.  ``keypoint_check``:
     run the frame-level keypoint test and the evidence-shift test of outlier-robust
-    models (``filter.FilterConfig.keypoint_check`` and ``shift_check``).
+    models (``filter.FilterConfig.keypoint_check`` and ``shift_check``);
+    ``shift_check=False`` turns off the evidence-shift test alone (it runs only with the
+    keypoint test).
     """
     model = presets.get_model(model)
     num_particles = _check_int("num_particles", num_particles, 1)
@@ -258,8 +261,9 @@ def make_options(
     if reinit_after is None:
         reinit_after = DEFAULT_REINIT_AFTER if model.robust else 0
     reinit_after = _check_int("reinit_after", reinit_after, 0)
-    if not isinstance(keypoint_check, bool | np.bool_):
-        raise ValueError(f"keypoint_check: expected True or False, got {keypoint_check!r}")
+    for name, flag in (("keypoint_check", keypoint_check), ("shift_check", shift_check)):
+        if not isinstance(flag, bool | np.bool_):
+            raise ValueError(f"{name}: expected True or False, got {flag!r}")
     nats = pf.FilterConfig.inconsistency_nats if model.robust else GAUSSIAN_INCONSISTENCY_NATS
     _not_text("ess_threshold", ess_threshold)
     config = pf.FilterConfig(
@@ -269,7 +273,7 @@ def make_options(
         ess_threshold=float(ess_threshold),
         reinit_after=reinit_after,
         keypoint_check=bool(keypoint_check),
-        shift_check=bool(keypoint_check),
+        shift_check=bool(keypoint_check) and bool(shift_check),
         inconsistency_nats=nats,
         inconsistent_ess_floor=0.0 if model.robust else INCONSISTENT_ESS_FLOOR,
         anneal_below=ANNEAL_BELOW,
@@ -433,6 +437,7 @@ def track(
     chunk_size: int = DEFAULT_CHUNK,
     reinit_after: int | None = None,
     keypoint_check: bool = True,
+    shift_check: bool = True,
 ) -> TrackResult:
     """Track the needle through a whole sequence (Algorithm 1, offline).
 
@@ -463,6 +468,9 @@ def track(
         ``reinit_after``.  False turns both tests off (with detections much noisier
         than ``pixel_sigma`` the keypoint test fires on chance deviations).  Other
         models never run them.
+      shift_check: False turns off the evidence-shift test alone, keeping the keypoint
+        test (for a track whose evidence drifts with the view: a slow drift of the
+        deficit can raise the CUSUM's alarm on a clean run, README, Reliability).
 
     Returns:
       A ``TrackResult`` (the contract's result fields).
@@ -491,6 +499,7 @@ def track(
         obs_params,
         reinit_after,
         keypoint_check,
+        shift_check,
     )
     chunk_size = _check_int("chunk_size", chunk_size, 1)
     scene = scene_from_sequence(seq)
@@ -613,6 +622,7 @@ def track_batch(
     devices=None,
     reinit_after: int | None = None,
     keypoint_check: bool = True,
+    shift_check: bool = True,
 ) -> list[TrackResult]:
     """Track many sequences at once (``vmap`` over sequences), same options as ``track``.
 
@@ -658,6 +668,7 @@ def track_batch(
         obs_params,
         reinit_after,
         keypoint_check,
+        shift_check,
     )
     chunk_size = _check_int("chunk_size", chunk_size, 1)
     if opts.seed + len(seqs) - 1 > MAX_SEED:
@@ -817,6 +828,7 @@ class Tracker:
         obs_params: ObsParams | None = None,
         reinit_after: int | None = None,
         keypoint_check: bool = True,
+        shift_check: bool = True,
     ):
         self._template = _scene_template(scene, num_body, init_pose)
         self._opts = make_options(
@@ -832,6 +844,7 @@ class Tracker:
             obs_params,
             reinit_after,
             keypoint_check,
+            shift_check,
         )
         sizes = self._template.image_size
         if self._opts.config.model.needs_images and np.any(sizes != sizes[0]):

@@ -276,9 +276,14 @@ def test_log_marginal_likelihood_gradient_without_resampling_matches_fd():
         )
         return log_marginal_likelihood(p, prior, fr, scene, cfg, key)
 
-    f = jax.jit(functools.partial(lml, cfg=no_resample))
+    # One compiled program gives both the gradient and the values the differences use.
+    value_and_grad = jax.jit(jax.value_and_grad(functools.partial(lml, cfg=no_resample)))
+
+    def f(th):
+        return value_and_grad(th)[0]
+
     theta = jnp.asarray([np.log(1.2), 0.0])
-    grad = np.asarray(jax.grad(f)(theta))
+    grad = np.asarray(value_and_grad(theta)[1])
     h = 1e-5
     fd = np.array([(f(theta + h * e) - f(theta - h * e)) / (2 * h) for e in np.eye(2)])
     assert np.all(np.isfinite(grad))

@@ -574,9 +574,17 @@ def test_bad_options_rejected_before_tracing():
         ({"motion_std": ("1e-4", "1e-3")}, "motion_std"),
         ({"keypoint_check": "no"}, "keypoint_check: expected True or False"),
         ({"keypoint_check": 0}, "keypoint_check"),
+        ({"shift_check": "no"}, "shift_check: expected True or False"),
     ]:
         with pytest.raises(ValueError, match=field):
             jn.track(sim.sequence, **kwargs)
+    # The switches reach the option checks from every entry point, each by its own name.
+    for kwargs in ({"keypoint_check": None}, {"shift_check": None}):
+        (name,) = kwargs
+        with pytest.raises(ValueError, match=f"^{name}: expected True or False"):
+            jn.track_batch([sim.sequence], num_particles=16, **kwargs)
+        with pytest.raises(ValueError, match=f"^{name}: expected True or False"):
+            jn.Tracker(sim.sequence, num_particles=16, **kwargs)
     with pytest.raises(ValueError, match=r"^seed: sequence b uses seed \+ b"):
         jn.track_batch([sim.sequence] * 2, seed=api.MAX_SEED, num_particles=16)
 

@@ -372,6 +372,13 @@ def test_keypoint_flag_in_one_robust_step(step_setup):
     assert off == dataclasses.replace(cfg, keypoint_check=False, shift_check=False)
     tracker = api.Tracker(seq, model="robust", num_particles=N, keypoint_check=False)
     assert tracker._opts.config == off
+    # shift_check=False: the evidence-shift test alone is off; it needs the keypoint test.
+    shift_off = api.make_options(2, "robust", N, shift_check=False).config
+    assert shift_off == dataclasses.replace(cfg, shift_check=False)
+    assert pf._checks_keypoints(shift_off) and not pf._checks_shift(shift_off)
+    assert api.make_options(2, "robust", N, keypoint_check=False, shift_check=True).config == off
+    tracker = api.Tracker(seq, model="robust", num_particles=N, shift_check=False)
+    assert tracker._opts.config == shift_off
 
 
 def test_small_regrasp_is_recovered_and_a_tail_tip_swap_is_flagged(fault_runs):
@@ -557,24 +564,34 @@ def test_reinitialisation_reseeds_a_lost_cloud(step_setup):
     assert int(new.lost_frames) == k - 1
 
 
-def _keypoint_reseed(state, frame, scene, opts):
-    """``_update`` then ``_apply_reseed``, and the re-seed's proposal (its quaternions,
-    drawn as ``_reseed`` draws them, and whether the frame could be reconstructed);
-    jitted, traced afresh: the gate constant is read at trace time."""
+def _keypoint_reseed(opts):
+    """A jitted ``(state, frame, scene, params, gate)`` -> ``(u, v, proposal, ok)``:
+    ``_update`` then ``_apply_reseed`` with ``gate`` (rad) in place of
+    ``KEYPOINT_RESEED_MAX_RAD``, and the re-seed's proposal (its quaternions, drawn as
+    ``_reseed`` draws them) and whether the frame could be reconstructed.  The step reads
+    the gate constant while it is traced; here the constant is swapped for the traced
+    argument during tracing (and restored after), so every gate runs through one
+    compiled program."""
     from jaxneedle import initialise
 
     n_new = int(round(opts.config.reinit_fraction * opts.config.num_particles))
 
-    def run(state, frame, scene, params):
-        u = pf._update(state, frame, scene, params, opts.config)
-        prior, ok = initialise.prior_from_frame(frame, scene, params.obs.sigma_px)
-        _, proposal = pf.sample_prior(jax.random.fold_in(u.k_resample, 1), prior, n_new)
-        return u, pf._apply_reseed(u, frame, scene, params, opts.config), proposal, ok
+    def run(state, frame, scene, params, gate):
+        constant = pf.KEYPOINT_RESEED_MAX_RAD
+        pf.KEYPOINT_RESEED_MAX_RAD = gate
+        try:
+            u = pf._update(state, frame, scene, params, opts.config)
+            prior, ok = initialise.prior_from_frame(frame, scene, params.obs.sigma_px)
+            _, proposal = pf.sample_prior(jax.random.fold_in(u.k_resample, 1), prior, n_new)
+            v = pf._apply_reseed(u, frame, scene, params, opts.config)
+        finally:
+            pf.KEYPOINT_RESEED_MAX_RAD = constant
+        return u, v, proposal, ok
 
-    return jax.jit(run)(state, frame, scene, opts.params)
+    return jax.jit(run)
 
 
-def test_keypoint_reseed_keeps_only_particles_near_the_old_cloud(step_setup, monkeypatch):
+def test_keypoint_reseed_keeps_only_particles_near_the_old_cloud(step_setup):
     """A re-seed asked for by the keypoint test alone (the needle slid 0.5 rad along its
     circle in the gripper: body points explained, tail and tip not) keeps only the
     re-seeded particles within KEYPOINT_RESEED_MAX_RAD of the old cloud's best one, and
@@ -589,6 +606,7 @@ def test_keypoint_reseed_keeps_only_particles_near_the_old_cloud(step_setup, mon
     slid[3:] = cv2.Rodrigues(r)[0].ravel()
     state = _state_around(slid, opts, lost=opts.config.reinit_after - 1)
     n_new = int(round(opts.config.reinit_fraction * N))
+    reseed = _keypoint_reseed(opts)
 
     def angles(u, quats):
         best = u.quats[int(np.argmax(np.asarray(u.joint_log_weight)))]
@@ -596,7 +614,7 @@ def test_keypoint_reseed_keeps_only_particles_near_the_old_cloud(step_setup, mon
 
     def check(gate):
         """Re-seed under ``gate``; returns the proposal's angles to the old best."""
-        u, v, proposal, ok = _keypoint_reseed(state, frame, scene, opts)
+        u, v, proposal, ok = reseed(state, frame, scene, opts.params, jnp.float32(gate))
         assert bool(u.keypoints_off) and bool(v.reinit)
         reference = pf.reference_log_likelihood(frame, scene, opts.params.obs, opts.config.model)
         deficit = pf.evidence_deficit(u.log_evidence, reference, u.num_obs)
@@ -621,11 +639,9 @@ def test_keypoint_reseed_keeps_only_particles_near_the_old_cloud(step_setup, mon
     assert np.any(proposal_angle > np.pi / 3)  # the other circle pose
     # A tighter gate, the median of the proposal's near particles: half of those go too.
     near = proposal_angle[proposal_angle <= pf.KEYPOINT_RESEED_MAX_RAD]
-    monkeypatch.setattr(pf, "KEYPOINT_RESEED_MAX_RAD", float(np.median(near)))
-    check(pf.KEYPOINT_RESEED_MAX_RAD)
+    check(float(np.median(near)))
     # No re-seeded particle near enough: no re-seed, the cloud as it was.
-    monkeypatch.setattr(pf, "KEYPOINT_RESEED_MAX_RAD", -1.0)
-    u, v, _, _ = _keypoint_reseed(state, frame, scene, opts)
+    u, v, _, _ = reseed(state, frame, scene, opts.params, jnp.float32(-1.0))
     assert bool(u.keypoints_off) and not bool(v.reinit)
     np.testing.assert_array_equal(np.asarray(v.quats), np.asarray(u.quats))
     np.testing.assert_array_equal(np.asarray(v.log_weight), np.asarray(u.log_weight))

@@ -24,8 +24,9 @@ from jaxneedle.simulator import simulate
 
 ROOT = Path(__file__).resolve().parents[1]
 
-# Runs in a fresh interpreter with 4 CPU devices.  B = 3 sequences of different lengths
-# (not a multiple of 4: the batch is padded to 4), typed PRNG keys in the state.
+# Runs in a fresh interpreter with 4 CPU devices.  A tree of 3 elements (padded to 4) is
+# placed one per device, typed PRNG keys included; track_batch runs B = 5 sequences of
+# different lengths (not a multiple of 4: padded to 8, 2 per device).
 _SCRIPT = textwrap.dedent(
     """
     import json, sys
@@ -36,9 +37,12 @@ _SCRIPT = textwrap.dedent(
     assert len(jax.devices()) == 4, jax.devices()
     seqs = [
         simulate("paper", motion="moving", num_frames=t, seed=s, include_init_pose=True).sequence
-        for s, t in ((0, 10), (1, 7), (2, 10))
+        for s, t in ((0, 10), (1, 7), (2, 10), (3, 9), (4, 6))
     ]
-    opts = dict(model="2pt+em", num_particles=64, seed=5, chunk_size=10, reinit_after=0)
+    # The options and the batch shape of the re-initialisation check below (5 sequences,
+    # one chunk of 14), so both checks run the same two compiled programs (4 devices and
+    # 1): each compile is tens of seconds of this script.
+    opts = dict(model="2pt+em", num_particles=64, seed=5, chunk_size=14, reinit_after=3)
 
     # The state really is sharded: padded to 4, one element per device.
     tree = {"x": np.arange(3.0), "key": jax.random.split(jax.random.key(0), 3)}
@@ -130,7 +134,7 @@ def test_batch_is_padded_and_spread_over_four_devices(four_devices):
 
 
 def test_sharded_results_equal_the_single_device_run(four_devices):
-    assert four_devices["lengths"] == [10, 7, 10]
+    assert four_devices["lengths"] == [10, 7, 10, 9, 6]
     # pose_cov: 1.0e-8 seen once N = 64 anneals (ANNEAL_MIN_ESS): float32 round-off of
     # the annealed frames' covariances, computed in slices of 2 against one batch
     tol = {"pose": 1e-5, "pose_cov": 1e-7, "ess": 1e-2, "log_evidence": 1e-3, "mode_weight": 1e-5}
