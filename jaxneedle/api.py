@@ -761,6 +761,21 @@ _PACKED_INFO = (
 )
 
 
+def _unpack_info(packed) -> Estimate:
+    """The ``Estimate`` (float64) of one packed step result (``_PACKED_INFO``)."""
+    out = np.asarray(packed, np.float64)
+    f = {name: out[a:b] for name, a, b in _PACKED_INFO}
+    return Estimate(
+        pose=f["pose"],
+        pose_cov=f["pose_cov"].reshape(6, 6),
+        ess=float(f["ess"][0]),
+        log_evidence=float(f["log_evidence"][0]),
+        mode_weight=float(f["mode_weight"][0]),
+        resampled=bool(f["resampled"][0]),
+        status=int(f["status"][0]),
+    )
+
+
 def _online_step_impl(state, frame, scene, params, config):
     """``filter.step`` with its ``StepInfo`` packed into one vector of the pose's
     dtype (layout ``_PACKED_INFO``; the flags and the status bits are small integers,
@@ -1074,17 +1089,7 @@ class Tracker:
             self._state, frame, self._scene, self._opts.params, self._opts.config
         )
         self.frames_seen += 1
-        out = np.asarray(packed, np.float64)
-        f = {name: out[a:b] for name, a, b in _PACKED_INFO}
-        return Estimate(
-            pose=f["pose"],
-            pose_cov=f["pose_cov"].reshape(6, 6),
-            ess=float(f["ess"][0]),
-            log_evidence=float(f["log_evidence"][0]),
-            mode_weight=float(f["mode_weight"][0]),
-            resampled=bool(f["resampled"][0]),
-            status=int(f["status"][0]),
-        )
+        return _unpack_info(packed)
 
 
 #: ``Tracker``'s body-point slots (M) for a dict scene.

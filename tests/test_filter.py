@@ -490,18 +490,13 @@ def test_tracker_set_noise_takes_effect_at_the_next_update_without_compiling():
         obs=before.obs._replace(sigma_px=jnp.asarray([2.0, 1.5], jnp.float32)),
     )
     _, packed = api._online_step(kept, frame, tracker._scene, want_params, tracker._opts.config)
-
-    def unpack(vector):  # the Tracker's own layout of the packed step info
-        v = np.asarray(vector, np.float64)
-        return {name: v[a:b] for name, a, b in api._PACKED_INFO}
-
-    want = unpack(packed)
-    np.testing.assert_array_equal(got.pose, want["pose"])
-    np.testing.assert_array_equal(got.pose_cov.ravel(), want["pose_cov"])
-    assert got.log_evidence == float(want["log_evidence"][0])
+    want = api._unpack_info(packed)  # the Tracker's own reading of the packed step info
+    np.testing.assert_array_equal(got.pose, want.pose)
+    np.testing.assert_array_equal(got.pose_cov, want.pose_cov)
+    assert got.log_evidence == want.log_evidence
     # The same step of the same cloud with the old noise: another evidence.
     _, old = api._online_step(kept_too, frame, tracker._scene, before, tracker._opts.config)
-    assert float(unpack(old)["log_evidence"][0]) != got.log_evidence
+    assert api._unpack_info(old).log_evidence != got.log_evidence
 
     fresh = jn.Tracker(seq, num_particles=128, seed=2, pixel_sigma=1.7, motion_std=(2e-4, 2e-3))
     early = jn.Tracker(seq, num_particles=128, seed=2)

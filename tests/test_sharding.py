@@ -73,7 +73,7 @@ _SCRIPT = textwrap.dedent(
                  faults=jump if s == 0 else None).sequence
         for s in range(5)
     ]
-    ropts = dict(model="2pt+em", num_particles=64, seed=1, chunk_size=14, reinit_after=3)
+    ropts = dict(opts, seed=1)  # the programs compiled above
     multi = api.track_batch(seqs, **ropts)
     single = api.track_batch(seqs, devices=jax.devices()[:1], **ropts)
     out["reinit"] = [np.flatnonzero(r.status & 32).tolist() for r in multi]
