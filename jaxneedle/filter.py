@@ -544,8 +544,6 @@ def _reseed(
     # through their likelihoods, which set their weights.
     prior, ok = initialise.prior_from_frame(*lax.stop_gradient((frame, scene, params.obs.sigma_px)))
     new_pos, new_quat = sample_prior(key, prior, n_new)
-    new_ll, _ = particle_log_likelihoods(new_pos, new_quat, frame, scene, params.obs, config.model)
-    new_ll = resampling.sanitize(new_ll)
     # The decision is taken under the outlier-robust variant of the model, so that a few
     # outliers (which make a non-robust model's evidence collapse) neither declare a good
     # cloud lost nor let a pose fitted to them take over: (1) the old cloud is lost under
@@ -558,13 +556,25 @@ def _reseed(
     # re-seed, whatever asked for it, needs re-seeded particles that explain the keypoints.
     rmodel = dataclasses.replace(config.model, robust=True)
     rref = reference_log_likelihood(frame, scene, params.obs, rmodel)
-    old_rll, _ = particle_log_likelihoods(positions, quats, frame, scene, params.obs, rmodel)
+    # The old and the re-seeded particles under the robust model in one evaluation (one
+    # copy of the likelihood's code in the compiled step, not two).
+    both_rll, _ = particle_log_likelihoods(
+        jnp.concatenate([positions, new_pos]),
+        jnp.concatenate([quats, new_quat]),
+        frame,
+        scene,
+        params.obs,
+        rmodel,
+    )
+    old_rll, new_rll = both_rll[:n], resampling.sanitize(both_rll[n:])
     old_rev = logsumexp(prev_log_weight + resampling.sanitize(old_rll))
     if config.model.robust:
-        new_rll = new_ll
+        new_ll = new_rll
     else:
-        new_rll, _ = particle_log_likelihoods(new_pos, new_quat, frame, scene, params.obs, rmodel)
-        new_rll = resampling.sanitize(new_rll)
+        new_ll, _ = particle_log_likelihoods(
+            new_pos, new_quat, frame, scene, params.obs, config.model
+        )
+        new_ll = resampling.sanitize(new_ll)
     thr = config.inconsistency_nats
     old_lost = evidence_deficit(old_rev, rref, num_obs) > thr
     gate_ok = jnp.ones((), bool)
