@@ -238,8 +238,8 @@ def batch_inputs(seqs, options):
 
 def _enable_compilation_cache() -> None:
     """Share XLA executables between the test workers, and keep them for later runs,
-    through JAX's persistent compilation cache in the temp directory (the notebook
-    kernels and subprocesses compile on their own)."""
+    through JAX's persistent compilation cache in the temp directory (subprocesses
+    compile on their own; the notebook kernels get this cache, tests/test_notebooks.py)."""
     import os
     import tempfile
 

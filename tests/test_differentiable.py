@@ -407,8 +407,12 @@ def test_learn_noise_recovers_sigma_on_a_small_case():
     is met with a wide margin by a working estimator, while a broken one (stuck at the
     start of 3.0, diverging, or a wrong-sign gradient) fails.
     """
-    sim = jn.simulate(scene="paper", num_frames=30, sigma_px=1.5, seed=1)
-    res = learn_noise(sim.sequence, init_sigma_px=3.0, steps=40, num_particles=200, seed=1)
+    # In float32, as a user runs it, not in this module's float64: notebooks/02 makes the
+    # same call (another seed and step count), so the two share one compiled program
+    # through the suite's compilation cache.
+    with jax.enable_x64(False):
+        sim = jn.simulate(scene="paper", num_frames=30, sigma_px=1.5, seed=1)
+        res = learn_noise(sim.sequence, init_sigma_px=3.0, steps=40, num_particles=200, seed=1)
     assert abs(res.sigma_px / 1.5 - 1.0) < 0.25, res.sigma_px
     assert res.history.sigma_px.shape == (40,)
     assert np.all(np.isfinite(res.history.log_marginal))
