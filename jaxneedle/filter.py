@@ -510,6 +510,16 @@ def _checks_keypoints(config: FilterConfig) -> bool:
     return config.keypoint_check and m.robust and (m.tail or m.tip) and has_reference(m)
 
 
+@jax.jit
+def _reseed_proposal(frame: Frame, scene: Scene, sigma_px: Array) -> tuple[Prior, Array]:
+    """``initialise.prior_from_frame``, jitted on its own: its trace, about half of a
+    re-seeding step's, is then made once per process and frame shape and reused by every
+    step program that contains it (XLA inlines it; the compiled code is the same)."""
+    from jaxneedle import initialise  # initialise imports this module
+
+    return initialise.prior_from_frame(frame, scene, sigma_px)
+
+
 def _reseed(
     key: Array,
     positions: Array,
@@ -535,14 +545,12 @@ def _reseed(
     Returns:
       (positions, quats, normalised log-weights, accepted () bool)
     """
-    from jaxneedle import initialise  # initialise imports this module
-
     n = config.num_particles
     n_new = max(1, min(n, int(round(config.reinit_fraction * n))))
     # The proposal is built without derivatives (its Levenberg-Marquardt refinement would
     # be differentiated through otherwise); gradients reach the re-seeded particles
     # through their likelihoods, which set their weights.
-    prior, ok = initialise.prior_from_frame(*lax.stop_gradient((frame, scene, params.obs.sigma_px)))
+    prior, ok = _reseed_proposal(*lax.stop_gradient((frame, scene, params.obs.sigma_px)))
     new_pos, new_quat = sample_prior(key, prior, n_new)
     # The decision is taken under the outlier-robust variant of the model, so that a few
     # outliers (which make a non-robust model's evidence collapse) neither declare a good
