@@ -514,7 +514,7 @@ def _checks_keypoints(config: FilterConfig) -> bool:
 def _reseed_proposal(frame: Frame, scene: Scene, sigma_px: Array) -> tuple[Prior, Array]:
     """``initialise.prior_from_frame``, jitted on its own: its trace, about half of a
     re-seeding step's, is then made once per process and frame shape and reused by every
-    step program that contains it (XLA inlines it; the compiled code is the same)."""
+    step program that contains it (XLA inlines the call; tracks are unchanged bit for bit)."""
     from jaxneedle import initialise  # initialise imports this module
 
     return initialise.prior_from_frame(frame, scene, sigma_px)
