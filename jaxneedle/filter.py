@@ -22,7 +22,6 @@ from jax.scipy.special import logsumexp
 
 from jaxneedle import estimate as estimate_lib
 from jaxneedle import motion, resampling
-from jaxneedle.chunked import vmap_in_chunks
 from jaxneedle.geometry import fastmath, so3
 from jaxneedle.observations import densities, fps, presets
 from jaxneedle.observations.params import ObsParams
@@ -1014,8 +1013,70 @@ def _where_batch(pred: Array, a, b):
     return jax.tree_util.tree_map(sel, a, b)
 
 
-#: Sequences re-seeded together by ``step_batch`` (see ``reseed_where_needed``).
+#: Sequences re-seeded together by ``step_batch`` (``_apply_where_needed``): at most this
+#: many in one vmapped call (``jaxneedle.chunked``'s LAPACK limit).
 RESEED_CHUNK = 64
+#: ``step_batch`` of B >= ANNEAL_GATHER_MIN_BATCH sequences anneals the sequences that
+#: need it ``ceil(B / ANNEAL_CHUNKS)`` at a time (``_apply_where_needed``): a frame where a
+#: few of them anneal costs about 1 / ANNEAL_CHUNKS of annealing the whole batch (B =
+#: 1024 sequences of 64 particles, where a few anneal on most frames: 20 against 57 ms
+#: per frame), and a frame where all do (a broad prior's first frame) runs ANNEAL_CHUNKS
+#: chunks.  Smaller batches anneal the whole batch at once.
+ANNEAL_GATHER_MIN_BATCH = 32
+ANNEAL_CHUNKS = 8
+
+
+def _identity(x):
+    return x
+
+
+def _run_chunk(fn, u, frames, scenes, order: Array, count: Array, first, k: int):
+    """``u`` with ``fn`` applied to the needing sequences ``order[first:first + k]``
+    (those at positions below ``count``), each written back to its place in the batch."""
+    b = order.shape[0]
+    # Clamped inside the batch: entries before ``first`` are written back unchanged.
+    start = jnp.minimum(first, b - k)
+    idx = lax.dynamic_slice(order, (start,), (k,))
+    pos = start + jnp.arange(k)
+    take = (pos >= first) & (pos < count)
+    sub_u, sub_f, sub_s = jax.tree_util.tree_map(lambda a: a[idx], (u, frames, scenes))
+    new = _where_batch(take, jax.vmap(fn)(sub_u, sub_f, sub_s), sub_u)
+    return jax.tree_util.tree_map(lambda a, n: a.at[idx].set(n), u, new)
+
+
+def _apply_where_needed(fn, need: Array, u, frames, scenes, chunk: int):
+    """``_where_batch(need, vmap(fn)(u, frames, scenes), u)``, computed only for the
+    sequences that need it, and not at all on a frame where none does.
+
+    ``chunk >= B``: ``fn`` for the whole batch, under one ``cond``.  Otherwise the
+    needing sequences are gathered to the front (in batch order) and run ``chunk`` at a
+    time, in a ``lax.scan`` over ``ceil(B / chunk)`` chunks, each under a ``cond`` that
+    skips the chunks past the last needing sequence; no call holds more than ``chunk``
+    sequences.  Reverse differentiable (``cond`` and ``scan``, no ``while``).
+    """
+    b = need.shape[0]
+    k = max(1, min(b, chunk))
+    count = jnp.sum(need, dtype=jnp.int32)
+    if k == b:
+
+        def whole(u_):
+            return _where_batch(need, jax.vmap(fn)(u_, frames, scenes), u_)
+
+        return lax.cond(count > 0, whole, _identity, u)
+    order = jnp.argsort(~need, stable=True)  # the needing sequences first
+
+    def body(carry, c):
+        first = c * k
+
+        def one(cur):
+            return _run_chunk(fn, cur, frames, scenes, order, count, first, k)
+
+        return lax.cond(first < count, one, _identity, carry), None
+
+    def chunks(u_):
+        return lax.scan(body, u_, jnp.arange(-(-b // k), dtype=jnp.int32))[0]
+
+    return lax.cond(count > 0, chunks, _identity, u)
 
 
 def step_batch(
@@ -1030,9 +1091,9 @@ def step_batch(
 
     ``vmap(step)`` would turn the annealing and re-initialisation ``cond`` s into selects
     and run the expensive annealed update and re-seeding on every frame of every
-    sequence; here each runs (for all B, kept only where needed) only on frames where at
-    least one sequence needs it.
-    Same values as ``vmap(step)``.
+    sequence; here each runs only for the sequences that need it, gathered into chunks
+    (``_apply_where_needed``), and not at all on frames where none does.
+    Same values as ``vmap(step)`` (to float32 round-off in a gathered chunk).
 
     ``mask`` (B,) bool, optional: the sequences whose frame is real.  A padded one never
     asks for the annealed update or the re-seed (its step is discarded by the caller);
@@ -1045,26 +1106,26 @@ def step_batch(
     real = jnp.ones(u.num_obs.shape, bool) if mask is None else jnp.asarray(mask, bool)
     if _anneals(config):
         need_anneal = jax.vmap(lambda v: _needs_anneal(v, config))(u) & real
-
-        def anneal_where_needed(u_):
-            new = jax.vmap(lambda a, f, c: _apply_anneal(a, f, c, params, config))(
-                u_, frames, scenes
-            )
-            return _where_batch(need_anneal, new, u_)
-
-        u = lax.cond(jnp.any(need_anneal), anneal_where_needed, lambda u_: u_, u)
+        b = need_anneal.shape[0]
+        u = _apply_where_needed(
+            lambda a, f, c: _apply_anneal(a, f, c, params, config),
+            need_anneal,
+            u,
+            frames,
+            scenes,
+            -(-b // ANNEAL_CHUNKS) if b >= ANNEAL_GATHER_MIN_BATCH else b,
+        )
     if config.reinit_after > 0:
-        need = _needs_reseed(u, config) & real
-
-        def reseed_where_needed(u_):
-            # RESEED_CHUNK sequences at a time (the candidates' eigh and LM solves are
-            # batched LAPACK calls; see jaxneedle.chunked).
-            new = vmap_in_chunks(
-                lambda a: _apply_reseed(*a, params, config), (u_, frames, scenes), RESEED_CHUNK
-            )
-            return _where_batch(need, new, u_)
-
-        u = lax.cond(jnp.any(need), reseed_where_needed, lambda u_: u_, u)
+        # RESEED_CHUNK sequences at a time (the candidates' eigh and LM solves are batched
+        # LAPACK calls; see jaxneedle.chunked).
+        u = _apply_where_needed(
+            lambda a, f, c: _apply_reseed(a, f, c, params, config),
+            _needs_reseed(u, config) & real,
+            u,
+            frames,
+            scenes,
+            RESEED_CHUNK,
+        )
     return jax.vmap(lambda v: _finish(v, config))(u)
 
 

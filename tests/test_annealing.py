@@ -119,10 +119,16 @@ def test_a_sequence_that_never_anneals_is_unchanged(monkeypatch):
     np.testing.assert_array_equal(tracks[0].ess, tracks[1].ess)
 
 
-def test_run_batch_anneals_only_the_sequences_that_need_it():
-    """``run_batch`` (annealing under one batch-level ``cond``) gives the values of
-    ``vmap(filter.run)`` (annealing computed and selected per sequence), for a batch in
-    which one sequence starts from a broad prior and one from a tight one."""
+def test_run_batch_anneals_only_the_sequences_that_need_it(monkeypatch):
+    """``run_batch`` (annealing only the sequences that need it, gathered into a chunk:
+    ``filter._apply_where_needed``) gives the values of ``vmap(filter.run)`` (annealing
+    computed and selected per sequence), for a batch in which one sequence starts from a
+    broad prior and one from a tight one.  The gathering, which ``step_batch`` uses for
+    batches of ``ANNEAL_GATHER_MIN_BATCH`` or more, is switched on here for a batch of 2
+    (chunks of 1); smaller batches anneal the whole batch under one ``cond``
+    (``tests/test_where_needed.py`` checks both branches)."""
+    monkeypatch.setattr(pf, "ANNEAL_GATHER_MIN_BATCH", 2)
+    monkeypatch.setattr(pf, "ANNEAL_CHUNKS", 2)
     seqs = [_broad_start(seed=5, num_frames=6), _broad_start(seed=6, num_frames=6)]
     options = [api.make_options(2, "2pt+em", 128, init_std=std) for std in (BROAD, (1e-5, 1e-4))]
     states, frames, scenes = batch_inputs(seqs, options)

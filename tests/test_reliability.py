@@ -893,11 +893,15 @@ def test_frame_type_is_unchanged():
     assert pf.FilterState._fields[:5] == ("position", "quat", "log_weight", "key", "lost_frames")
 
 
-def test_run_batch_equals_vmap_of_run_through_a_reinitialisation():
-    """``filter.run_batch`` (re-seeding under one batch-level ``cond``) gives the values
-    of ``vmap(filter.run)`` (re-seeding computed and selected per sequence), for a batch
-    in which one sequence loses its track (a regrasp) and is re-initialised and one does
-    not, with a padded tail on the second."""
+def test_run_batch_equals_vmap_of_run_through_a_reinitialisation(monkeypatch):
+    """``filter.run_batch`` (re-seeding only the sequences that need it, gathered into
+    chunks of ``RESEED_CHUNK``: ``filter._apply_where_needed``) gives the values of
+    ``vmap(filter.run)`` (re-seeding computed and selected per sequence), for a batch in
+    which one sequence loses its track (a regrasp) and is re-initialised and one does
+    not, with a padded tail on the second.  Chunks of 1 here, so that the batch of 2
+    takes the chunked path of batches over 64 (the padded-sequence test below takes the
+    whole-batch one)."""
+    monkeypatch.setattr(pf, "RESEED_CHUNK", 1)
     seqs = [
         _sim(FAULTS["jump"], seed=3, num_frames=32).sequence,
         _sim(seed=4, num_frames=32).sequence,
