@@ -1018,10 +1018,10 @@ def _where_batch(pred: Array, a, b):
 RESEED_CHUNK = 64
 #: ``step_batch`` of B >= ANNEAL_GATHER_MIN_BATCH sequences anneals the sequences that
 #: need it ``ceil(B / ANNEAL_CHUNKS)`` at a time (``_apply_where_needed``): a frame where a
-#: few of them anneal costs about 1 / ANNEAL_CHUNKS of annealing the whole batch (B =
-#: 1024 sequences of 64 particles, where a few anneal on most frames: 20 against 57 ms
-#: per frame), and a frame where all do (a broad prior's first frame) runs ANNEAL_CHUNKS
-#: chunks.  Smaller batches anneal the whole batch at once.
+#: few of them anneal costs one chunk, not the whole batch (B = 1024 sequences of 64
+#: particles, where a few anneal on most frames: 16.9 against 57.8 ms per frame in
+#: ``bench.bench_batched``), and a frame where all do (a broad prior's first frame) runs
+#: ANNEAL_CHUNKS chunks.  Smaller batches anneal the whole batch at once.
 ANNEAL_GATHER_MIN_BATCH = 32
 ANNEAL_CHUNKS = 8
 
