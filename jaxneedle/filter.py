@@ -1063,17 +1063,19 @@ def _apply_where_needed(fn, need: Array, u, frames, scenes, chunk: int):
             return _where_batch(need, jax.vmap(fn)(u_, frames, scenes), u_)
 
         return lax.cond(count > 0, whole, _identity, u)
-    order = jnp.argsort(~need, stable=True)  # the needing sequences first
-
-    def body(carry, c):
-        first = c * k
-
-        def one(cur):
-            return _run_chunk(fn, cur, frames, scenes, order, count, first, k)
-
-        return lax.cond(first < count, one, _identity, carry), None
 
     def chunks(u_):
+        # Sorted only on frames where some sequence needs ``fn``.
+        order = jnp.argsort(~need, stable=True)  # the needing sequences first
+
+        def body(carry, c):
+            first = c * k
+
+            def one(cur):
+                return _run_chunk(fn, cur, frames, scenes, order, count, first, k)
+
+            return lax.cond(first < count, one, _identity, carry), None
+
         return lax.scan(body, u_, jnp.arange(-(-b // k), dtype=jnp.int32))[0]
 
     return lax.cond(count > 0, chunks, _identity, u)
