@@ -1,7 +1,5 @@
 """``python -m jaxneedle``: the command line, see `jaxneedle.cli`."""
 
-import sys
+from jaxneedle.cli import run
 
-from jaxneedle.cli import main
-
-sys.exit(main())
+run()

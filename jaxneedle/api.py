@@ -135,6 +135,12 @@ def _pair(name: str, value, default) -> tuple[float, float]:
         raise ValueError(f"{name}: expected (position_m, rotation_rad), got {value!r}") from None
     if not (math.isfinite(pos) and math.isfinite(rot) and pos >= 0 and rot >= 0):
         raise ValueError(f"{name}: expected two finite values >= 0, got {value!r}")
+    if pos > contract.MAX_POSITION_M or rot > math.pi:
+        raise ValueError(
+            f"{name}: expected a position std <= {contract.MAX_POSITION_M:g} m and a "
+            f"rotation std <= pi rad (a wider one is no longer a spread about a pose, and "
+            f"overflows float32), got {value!r}"
+        )
     return pos, rot
 
 
@@ -144,6 +150,10 @@ def _not_text(name: str, value) -> None:
         isinstance(value, np.ndarray) and value.dtype.kind in "USO"
     ):
         raise ValueError(f"{name}: expected a number, got {value!r}")
+
+
+#: The pixel noise stds accepted (px).
+PIXEL_SIGMA_RANGE_PX = (1e-3, 1e5)
 
 
 def _check_sigma(pixel_sigma, num_cameras: int) -> np.ndarray:
@@ -159,6 +169,12 @@ def _check_sigma(pixel_sigma, num_cameras: int) -> np.ndarray:
         )
     if not np.all(np.isfinite(sigma)) or np.any(sigma <= 0):
         raise ValueError(f"pixel_sigma: expected finite values > 0, got {pixel_sigma!r}")
+    lo, hi = PIXEL_SIGMA_RANGE_PX
+    if np.any(sigma < lo) or np.any(sigma > hi):
+        raise ValueError(
+            f"pixel_sigma: expected values in [{lo:g}, {hi:g}] px (the likelihood's "
+            f"squared residuals overflow float32 beyond), got {pixel_sigma!r}"
+        )
     return np.broadcast_to(sigma, (num_cameras,))
 
 
@@ -1000,7 +1016,7 @@ class Tracker:
                     f"got shape {act.shape}"
                     + ("" if act.shape != (6,) else " with non-finite entries")
                 )
-            contract._check_float32_range("action", act)  # inf in the float32 step
+            contract._check_pose_range("action", act)  # overflows in the float32 step
         dtype = np.dtype(DTYPE)
         frame = Frame(
             tail_px=det["tail"].astype(dtype),

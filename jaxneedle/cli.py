@@ -17,6 +17,7 @@ import argparse
 import contextlib
 import io
 import math
+import os
 import signal
 import sys
 import traceback
@@ -216,15 +217,15 @@ def _cmd_track(args: argparse.Namespace) -> int:
         kwargs["motion_std"] = tuple(args.motion_std)
     if args.init_std is not None:
         kwargs["init_std"] = tuple(args.init_std)
-        if seq.init_pose is None:
-            _warn(
-                f"--init-std is ignored: {args.sequence} has no init_pose, so the filter "
-                "starts from the detections with their own spread ('jaxneedle simulate "
-                "--init-pose' writes an init_pose)"
-            )
     if args.resample is not None:
         kwargs["resampling"] = args.resample
     result = _call(track, _TRACK_OPTIONS, seq, **kwargs)
+    if args.init_std is not None and seq.init_pose is None:  # after track checked it
+        _warn(
+            f"--init-std is ignored: {args.sequence} has no init_pose, so the filter "
+            "starts from the detections with their own spread ('jaxneedle simulate "
+            "--init-pose' writes an init_pose)"
+        )
     contract.save_result(out, result)
 
     frames = int(np.shape(result.pose)[0])
@@ -289,6 +290,13 @@ def _track_warnings(counts: dict[str, int], frames: int, model: str) -> list[str
             "the 'robust' model (--model robust) tolerates wrong detections and re-seeds a "
             "lost track"
         )
+    n = counts.get("no_detections", 0)
+    if n > LOST_TRACK_SHARE * frames:
+        out.append(
+            f"{n} of {frames} frames have no usable detection (flagged no_detections): "
+            "their poses are the motion model's prediction only; a pixel outside its "
+            "camera's image counts as missing, so check the sequence's image_size"
+        )
     return out
 
 
@@ -304,6 +312,12 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         )
     stats = metrics.summary(metrics.pose_errors(result.pose, seq.gt_pose), skip=args.skip)
     pos, rot = stats["position_mm"], stats["rotation_deg"]
+    failed = int(np.sum(~np.all(np.isfinite(result.pose[args.skip :]), axis=1)))
+    if failed:  # the result contract allows a failed frame's NaN pose
+        _warn(
+            f"{failed} of {pos['frames']} evaluated frames have a non-finite pose in "
+            f"{args.result}: the statistics that include them are NaN"
+        )
     lines = [
         f"evaluate: {pos['frames']} frames (skipped {args.skip}), model {result.model}",
         "position error (mm):  "
@@ -856,7 +870,14 @@ class _Terminated(BaseException):
         self.signum = signum
 
 
+#: The termination signal received while the command ran (None: none), kept beside the
+#: exception: an exception raised where Python only prints it (a finaliser) is lost, and
+#: the command must still end as terminated.
+_received: list[int] = []
+
+
 def _raise_terminated(signum: int, _frame: Any) -> None:
+    _received.append(signum)
     raise _Terminated(signum)
 
 
@@ -898,10 +919,14 @@ def main(argv: Sequence[str] | None = None) -> int:
       0
     """
     args = build_parser().parse_args(argv)
+    _received.clear()
     try:
         with _termination_signals():
             _enable_cache(args)
-            return int(args.func(args))
+            code = int(args.func(args))
+        if _received:  # the _Terminated raised was swallowed on the way
+            raise _Terminated(_received[0])
+        return code
     except KeyboardInterrupt:
         print(f"{PROG}: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
@@ -932,5 +957,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
 
 
+def run() -> None:
+    """The ``jaxneedle`` program: ``main()``, then exit with its status.  An interrupted
+    or terminated command ends at once after its cleanup (``os._exit``): a signal that
+    arrived while XLA compiled left compiler threads that crashed the interpreter's
+    shutdown (exit status 139 instead of 143)."""
+    code = main()
+    if code == EXIT_INTERRUPTED or code > 128:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(code)
+    sys.exit(code)
+
+
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    run()

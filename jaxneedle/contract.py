@@ -237,6 +237,47 @@ def _check_float32_range(name: str, arr: np.ndarray) -> None:
         )
 
 
+#: The largest position, translation, position increment or needle radius accepted, in
+#: metres.  The filter computes in float32 (about 7 significant digits): 100 m from the
+#: origin still resolves 8 micrometres, and far larger values overflow in its squares
+#: (an ``init_pose`` of 1e30 m, or a camera 1e30 m away, gave NaN poses).
+MAX_POSITION_M = 100.0
+#: The smallest needle radius accepted (m): a micrometre.
+MIN_RADIUS_M = 1e-6
+#: The longest axis-angle vector accepted (rad).  Every rotation has one of norm <= pi;
+#: a much longer one overflows the float32 quaternion exponential (an action's
+#: rotation of 1e20 rad gave NaN orientations from that frame on).
+MAX_ROTATION_RAD = 2.0 * np.pi
+#: Focal lengths accepted (px).  Outside, a needle projects to far below a pixel or far
+#: beyond any image (fx = 1e-30 or 1e30 made every frame unreadable).
+FOCAL_RANGE_PX = (1.0, 1e7)
+
+
+def _check_position_range(name: str, arr: np.ndarray) -> None:
+    big = np.abs(arr) > MAX_POSITION_M
+    if np.any(big):
+        where = tuple(int(i) for i in np.argwhere(big)[0])
+        raise ContractError(
+            f"{name}: expected positions within {MAX_POSITION_M:g} m of the origin (the "
+            f"filter computes in float32), got {arr[where]} at index {where}"
+        )
+
+
+def _check_pose_range(name: str, arr: np.ndarray) -> None:
+    """Poses and actions, (..., 6) ``[b (m), q (rad)]``: ``|b_k| <= MAX_POSITION_M`` and
+    ``|q| <= MAX_ROTATION_RAD``."""
+    _check_position_range(name, arr[..., :3])
+    norm = np.linalg.norm(arr[..., 3:], axis=-1)
+    long = norm > MAX_ROTATION_RAD * (1.0 + 1e-9)
+    if np.any(long):
+        where = tuple(int(i) for i in np.argwhere(long)[0])
+        at = f" at index {where}" if where else ""
+        raise ContractError(
+            f"{name}: expected an axis-angle rotation of norm <= 2 pi rad (every rotation "
+            f"has one of norm <= pi), got norm {norm[where]:.6g}{at}"
+        )
+
+
 def _pixels(
     name: str, value: Any, pattern: tuple[str | int, ...], dims: dict[str, int]
 ) -> np.ndarray:
@@ -341,6 +382,18 @@ def _check_intrinsics(K: np.ndarray) -> None:
             raise ContractError(
                 f"intrinsics: camera {c}: expected positive focal lengths, got fx={fx}, fy={fy}"
             )
+        lo, hi = FOCAL_RANGE_PX
+        if not (lo <= fx <= hi and lo <= fy <= hi):
+            raise ContractError(
+                f"intrinsics: camera {c}: expected focal lengths in [{lo:g}, {hi:g}] px, "
+                f"got fx={fx:.6g}, fy={fy:.6g}"
+            )
+        big = np.abs(K[c, :2, 1:]) > MAX_PIXEL_MAGNITUDE * 10
+        if np.any(big):
+            raise ContractError(
+                f"intrinsics: camera {c}: expected a skew and principal point within "
+                f"{MAX_PIXEL_MAGNITUDE * 10:g} px, got {K[c, :2, 1:].tolist()}"
+            )
 
 
 def _check_extrinsics(T: np.ndarray) -> None:
@@ -350,6 +403,7 @@ def _check_extrinsics(T: np.ndarray) -> None:
             raise ContractError(
                 f"extrinsics: camera {c}: expected last row [0, 0, 0, 1], got {T[c, 3].tolist()}"
             )
+        _check_position_range(f"extrinsics: camera {c}: translation", T[c, :3, 3])
         R = T[c, :3, :3]
         ortho_err = float(np.max(np.abs(R.T @ R - eye)))
         if ortho_err > _ROTATION_TOL:
@@ -454,8 +508,11 @@ def validate_sequence(seq: Sequence) -> Sequence:
         )
 
     needle_radius = _scalar("needle_radius", seq.needle_radius)
-    if not needle_radius > 0.0:
-        raise ContractError(f"needle_radius: expected > 0 (metres), got {needle_radius}")
+    if not MIN_RADIUS_M <= needle_radius <= MAX_POSITION_M:
+        raise ContractError(
+            f"needle_radius: expected a radius in [{MIN_RADIUS_M:g}, {MAX_POSITION_M:g}] "
+            f"metres, got {needle_radius}"
+        )
     needle_arc = _scalar("needle_arc", seq.needle_arc)
     if not 0.0 < needle_arc < 2.0 * np.pi:
         raise ContractError(f"needle_arc: expected a value in (0, 2 pi) radians, got {needle_arc}")
@@ -483,8 +540,7 @@ def validate_sequence(seq: Sequence) -> Sequence:
         arr = _float_array(name, value)
         _match_shape(name, arr, pattern, dims)
         _check_finite(name, arr)
-        if name != "gt_pose":  # the filter reads these in float32
-            _check_float32_range(name, arr)
+        _check_pose_range(name, arr)
         optional[name] = arr
 
     detection_image = None
@@ -856,7 +912,8 @@ def _atomic_write(target: Path, write, mode: str = "wb") -> Path:
     target directory (created with mode 0o666 minus the umask, like an ordinary file),
     which is flushed and ``fsync``-ed, then ``os.replace``-d onto ``target``; on any
     failure the temporary file is removed and an existing ``target`` is left untouched.
-    A temporary file that cannot be created raises ``ContractError`` naming ``target``."""
+    A temporary file that cannot be created, or an ``OSError`` without a file name while
+    writing (a full disk, a file size limit), raises ``ContractError`` naming ``target``."""
     tmp = target.parent / f".{target.name}.{secrets.token_hex(8)}.tmp"
     try:
         fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
@@ -868,11 +925,15 @@ def _atomic_write(target: Path, write, mode: str = "wb") -> Path:
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, target)
-    except BaseException:
+    except BaseException as exc:
         try:
             os.unlink(tmp)
         except FileNotFoundError:
             pass
+        if isinstance(exc, OSError) and exc.filename is None:  # a full disk, a quota
+            raise ContractError(
+                f"path: cannot write {str(target)!r} ({exc.strerror or exc})"
+            ) from exc
         raise
     _fsync_directory(target.parent)
     return target

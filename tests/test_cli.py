@@ -136,8 +136,12 @@ def test_json_summary_is_strict_json_with_nan(files, capsys):
     pose = result.pose.copy()
     pose[3, 0] = np.nan
     nan_out = contract.save_result(files.dir / "nan.npz", result._replace(pose=pose))
-    code, out, _ = run(["--json", "evaluate", files.seq, nan_out], capsys)
+    code, out, err = run(["--json", "evaluate", files.seq, nan_out], capsys)
     assert code == 0
+    assert err.splitlines() == [
+        f"jaxneedle: warning: 1 of 4 evaluated frames have a non-finite pose in {nan_out}: "
+        "the statistics that include them are NaN"
+    ]
     assert "NaN" not in out
     payload = json.loads(out, parse_constant=lambda name: pytest.fail(f"not JSON: {name}"))
     assert payload["position_mm"]["final"] is None and payload["position_mm"]["mean"] is None
@@ -332,6 +336,53 @@ def test_termination_signal_during_a_write_leaves_no_partial_file(
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out.bin"]
     assert target.read_bytes() == b"old"
     assert signal.getsignal(sig) is before  # the previous handler is back
+
+
+def test_a_termination_signal_whose_exception_is_swallowed_still_ends_the_command(
+    tmp_path, capsys, monkeypatch
+):
+    """Python only prints an exception raised in a finaliser: a SIGTERM that lands there
+    must still end the command as terminated, not as a success."""
+    import os
+    import signal
+
+    def demo(*args, **kwargs):
+        try:
+            os.kill(os.getpid(), signal.SIGTERM)
+        except BaseException:  # noqa: BLE001 -- what a finaliser's caller does
+            pass
+        return {"summary_line": "demo: ok"}
+
+    monkeypatch.setitem(sys.modules, "jaxneedle.demo", types.SimpleNamespace(run_demo=demo))
+    code, out, err = run(["demo", "--out", tmp_path], capsys)
+    assert code == 128 + signal.SIGTERM
+    assert err.splitlines()[-1] == "jaxneedle: terminated (SIGTERM)"
+
+
+@pytest.mark.parametrize("code", [0, 2, 130, 143])
+def test_the_program_skips_the_interpreter_shutdown_only_when_interrupted(monkeypatch, code):
+    """``jaxneedle`` (``cli.run``): a signal during XLA compilation left threads that
+    crashed Python's shutdown (exit 139), so an interrupted command ends with
+    ``os._exit``; any other status goes through ``sys.exit``."""
+
+    class Exited(BaseException):
+        pass
+
+    calls = []
+
+    def fake_exit(status):
+        calls.append(("os._exit", status))
+        raise Exited
+
+    monkeypatch.setattr(cli, "main", lambda: code)
+    monkeypatch.setattr(cli.os, "_exit", fake_exit)
+    try:
+        cli.run()
+    except SystemExit as exc:
+        calls.append(("sys.exit", exc.code))
+    except Exited:
+        pass
+    assert calls == [("os._exit" if code >= 130 else "sys.exit", code)]
 
 
 def test_demo_takes_frames_particles_and_seed(tmp_path, monkeypatch, capsys):
@@ -840,6 +891,17 @@ def test_track_warns_when_the_flags_say_the_track_is_lost(files, capsys, monkeyp
     status[:3] = pf.STATUS_INCONSISTENT
     code, _, err = run(argv, capsys)
     assert code == 0 and err.startswith("jaxneedle: warning: 3 of 10 frames are flagged")
+
+    # Frames without a usable detection (an image_size that drops every pixel): the
+    # poses are predictions, so the run says so; no robust hint, it would not help.
+    status[:] = 0
+    status[:3] = pf.STATUS_NO_DETECTIONS
+    code, _, err = run(argv, capsys)
+    assert code == 0 and err.splitlines() == [
+        "jaxneedle: warning: 3 of 10 frames have no usable detection (flagged "
+        "no_detections): their poses are the motion model's prediction only; a pixel "
+        "outside its camera's image counts as missing, so check the sequence's image_size"
+    ]
 
 
 @pytest.mark.parametrize("command, module, func", DIRECTORY_COMMANDS)

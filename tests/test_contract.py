@@ -193,20 +193,65 @@ def test_pixels_far_outside_the_image_become_invalid_zeros():
 
 def test_values_beyond_float32_are_refused_where_the_filter_reads_them():
     seq = make_sequence()
-    actions = np.zeros((seq.num_frames, 6))
-    actions[3, 0] = 1e39
-    with pytest.raises(ContractError, match=r"^actions: expected values within float32 range"):
-        validate_sequence(seq._replace(actions=actions))
-    pose = np.array([0.0, 0.0, 0.1, 0.0, 0.0, -1e300])
-    with pytest.raises(ContractError, match=r"^init_pose: expected values within float32"):
-        validate_sequence(seq._replace(init_pose=pose))
     ext = seq.extrinsics.copy()
     ext[1, 0, 3] = 4e38
     with pytest.raises(ContractError, match=r"^extrinsics: expected values within float32"):
         validate_sequence(seq._replace(extrinsics=ext))
-    gt = np.zeros((seq.num_frames, 6))
-    gt[0, 0] = 1e39  # gt_pose is read in float64 only
-    assert validate_sequence(seq._replace(gt_pose=gt)).gt_pose[0, 0] == 1e39
+    K = seq.intrinsics.copy()
+    K[0, 0, 2] = 1e39
+    with pytest.raises(ContractError, match=r"^intrinsics: expected values within float32"):
+        validate_sequence(seq._replace(intrinsics=K))
+
+
+def test_values_far_outside_a_needle_scene_are_refused():
+    """Finite in float32 is not enough either: the filter squares positions, rotation
+    vectors and focal lengths in float32 (an action's rotation of 1e20 rad, an
+    init_pose 1e30 m away or a camera 1e30 m away gave NaN poses with exit status 0).
+    Each field has a physical range, checked before anything is traced; the limits
+    themselves are accepted."""
+    seq = make_sequence()
+    t = seq.num_frames
+
+    def refused(match, **fields):
+        with pytest.raises(ContractError, match=match):
+            validate_sequence(seq._replace(**fields))
+
+    actions = np.zeros((t, 6))
+    actions[3, 3] = 1e20
+    refused(
+        r"^actions: expected an axis-angle rotation of norm <= 2 pi rad .* at index \(3,\)",
+        actions=actions,
+    )
+    actions[3] = [1e30, 0, 0, 0, 0, 0]
+    refused(r"^actions: expected positions within 100 m of the origin", actions=actions)
+    refused(
+        r"^init_pose: expected an axis-angle rotation of norm <= 2 pi rad .* got norm 1e\+30$",
+        init_pose=np.array([0.0, 0.0, 0.1, 0.0, 0.0, -1e30]),
+    )
+    gt = np.array(seq.gt_pose, float).copy()
+    gt[0, 0] = 1e300  # the error statistics overflowed
+    refused(r"^gt_pose: expected positions within 100 m", gt_pose=gt)
+    ext = seq.extrinsics.copy()
+    ext[1, 2, 3] = 1e30
+    refused(r"^extrinsics: camera 1: translation: expected positions within 100 m", extrinsics=ext)
+    for radius in (1e39, 1e3, 1e-40, 1e-7):
+        refused(r"^needle_radius: expected a radius in \[1e-06, 100\] metres", needle_radius=radius)
+    for f in (1e-30, 0.5, 1e8, 1e30):
+        K = seq.intrinsics.copy()
+        K[0, 1, 1] = f
+        refused(r"^intrinsics: camera 0: expected focal lengths in \[1, 1e\+07\] px", intrinsics=K)
+    K = seq.intrinsics.copy()
+    K[1, 0, 2] = 1e9
+    refused(
+        r"^intrinsics: camera 1: expected a skew and principal point within 1e\+07 px", intrinsics=K
+    )
+
+    # The limits are accepted: 100 m, a rotation of norm 2 pi (the identity), 1e-6 m.
+    actions = np.zeros((t, 6))
+    actions[2, :3] = [100.0, -100.0, 100.0]
+    actions[3, 3:] = [0.0, 2.0 * np.pi, 0.0]
+    ok = validate_sequence(seq._replace(actions=actions, needle_radius=1e-6))
+    assert ok.actions[3, 4] == 2.0 * np.pi and ok.needle_radius == 1e-6
 
 
 def test_frame_detections_pixels_and_masks_come_together():
@@ -681,8 +726,28 @@ def test_failed_replace_leaves_no_file_and_no_temp(tmp_path, monkeypatch):
         raise OSError("disk on fire")
 
     monkeypatch.setattr(contract.os, "replace", boom)
-    with pytest.raises(OSError, match="disk on fire"):
-        save_sequence(tmp_path / "seq.npz", make_sequence())
+    target = str(tmp_path / "seq.npz")
+    with pytest.raises(ContractError, match=rf"^path: cannot write {re.escape(repr(target))} "):
+        save_sequence(target, make_sequence())
+    assert os.listdir(tmp_path) == []
+
+
+def test_a_write_that_fails_without_a_file_name_names_the_target(tmp_path, monkeypatch):
+    """A full disk or a file size limit is an OSError without a file name: the error
+    names the file being written, and no temporary file is left."""
+    import errno
+
+    def full(fh, **arrays):
+        fh.write(b"PK partial")
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(contract.np, "savez_compressed", full)
+    monkeypatch.setattr(contract.np, "savez", full)
+    target = str(tmp_path / "seq.npz")
+    with pytest.raises(
+        ContractError, match=rf"^path: cannot write {re.escape(repr(target))} \(No space left"
+    ):
+        save_sequence(target, make_sequence())
     assert os.listdir(tmp_path) == []
 
 
@@ -723,7 +788,9 @@ def test_text_writes_are_atomic_and_create_the_directory(tmp_path, monkeypatch):
         raise OSError("disk on fire")
 
     monkeypatch.setattr(contract.os, "replace", boom)
-    with pytest.raises(OSError, match="disk on fire"):
+    with pytest.raises(
+        ContractError, match=r"^path: cannot write .*results.json.* \(disk on fire\)"
+    ):
         contract.write_text_atomic(path, "σ partial")
     assert path.read_text(encoding="utf-8") == '{"a": 1}\n'
     assert os.listdir(path.parent) == ["results.json"]

@@ -398,8 +398,10 @@ def test_tracker_rejects_bad_detections_and_treats_nan_as_missing():
         tracker.update(det, np.array([0.0, 0.0, np.nan, 0.0, 0.0, 0.0]))
     with pytest.raises(ValueError, match="detections: expected a dict"):
         tracker.update([1, 2, 3], seq.actions[0])
-    with pytest.raises(ValueError, match="action: expected values within float32 range"):
+    with pytest.raises(ValueError, match="action: expected positions within 100 m"):
         tracker.update(det, np.array([1e39, 0.0, 0.0, 0.0, 0.0, 0.0]))  # inf in float32
+    with pytest.raises(ValueError, match="action: expected an axis-angle rotation of norm"):
+        tracker.update(det, np.array([0.0, 0.0, 0.0, 1e20, 0.0, 0.0]))  # NaN in float32
     no_masks = {k: det[k] for k in ("tail", "tip", "body")}
     with pytest.raises(ValueError, match="tail_valid: missing, but tail was given"):
         tracker.update(no_masks, seq.actions[0])
@@ -460,6 +462,15 @@ def test_tracker_set_noise_takes_effect_at_the_next_update_without_compiling():
         tracker.set_noise(pixel_sigma=[1.0, 2.0, 3.0])
     with pytest.raises(ValueError, match=r"^motion_std: "):
         tracker.set_noise(motion_std=(1e-4,))
+    # Finite but beyond what a float32 step survives (NaN poses before these checks).
+    with pytest.raises(ValueError, match=r"^motion_std: expected a position std <= 100 m"):
+        tracker.set_noise(motion_std=(0.0, 1e19))
+    with pytest.raises(ValueError, match=r"^motion_std: expected a position std <= 100 m"):
+        tracker.set_noise(motion_std=(1e30, 0.0))
+    with pytest.raises(ValueError, match=r"^pixel_sigma: expected values in \[0.001, 100000\]"):
+        tracker.set_noise(pixel_sigma=[1.0, 1e-30])
+    with pytest.raises(ValueError, match=r"^init_std: expected a position std <= 100 m"):
+        tracker.reset(init_pose=seq.gt_pose[3], init_std=(0.0, 4.0))
     with pytest.raises(ValueError, match=r"^obs_params.outlier_prob: "):
         tracker.set_noise(obs_params=before.obs._replace(outlier_prob=1.5))
     with pytest.raises(ValueError, match=r"^pixel_sigma: expected None when obs_params"):

@@ -684,6 +684,27 @@ def test_handled_inputs_run_through_the_filter():
     assert np.median(err[20:]) < 2.0
 
 
+def test_the_largest_accepted_inputs_run_through_the_filter():
+    """The contract's and the options' limits (``contract.MAX_POSITION_M``,
+    ``MAX_ROTATION_RAD``, the noise ranges) keep the float32 step finite: an action of
+    100 m per axis and one of a 2 pi rotation, then the widest motion noise and prior
+    and the smallest and largest pixel sigma, each give a finite result (past the
+    limits, NaN poses came out before)."""
+    seq = _sim(None, seed=6, num_frames=24).sequence
+    actions = np.array(seq.actions).copy()
+    actions[5, :3] = [100.0, -100.0, 100.0]
+    actions[9, 3:] = [0.0, 2.0 * np.pi, 0.0]
+    _assert_finite_result(_track(seq._replace(actions=actions)))
+    for kwargs in (
+        {"motion_std": (100.0, np.pi)},
+        {"init_std": (100.0, np.pi)},
+        {"pixel_sigma": 1e-3},
+        {"pixel_sigma": 1e5},
+    ):
+        r = api.track(seq, model="robust", num_particles=N, chunk_size=CHUNK, **kwargs)
+        _assert_finite_result(r)
+
+
 # --------------------------------------------------------------------------- long runs
 
 
