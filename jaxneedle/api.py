@@ -202,7 +202,11 @@ class Options(NamedTuple):
 #: ``ObsParams`` fields: shape (``"C"``: one per camera) and the open / closed range
 #: of valid values.
 _OBS_PARAM_RULES: dict[str, tuple[tuple, str, float, float]] = {
-    "sigma_px": (("C",), "(0, inf)", 0.0, math.inf),
+    "sigma_px": (
+        ("C",),
+        f"[{PIXEL_SIGMA_RANGE_PX[0]:g}, {PIXEL_SIGMA_RANGE_PX[1]:g}]",
+        *PIXEL_SIGMA_RANGE_PX,
+    ),
     "ep_std": ((5,), "(0, inf)", 0.0, math.inf),
     "pose_std": ((6,), "(0, inf)", 0.0, math.inf),
     "outlier_prob": ((), "[0, 1)", 0.0, 1.0),
@@ -229,6 +233,7 @@ def check_obs_params(obs_params, num_cameras: int) -> ObsParams:
     for name, (pattern, text, low, high) in _OBS_PARAM_RULES.items():
         field = f"obs_params.{name}"
         given = getattr(obs_params, name)
+        _not_text(field, given)
         try:
             value = np.asarray(given, np.float64)
         except (TypeError, ValueError):
@@ -282,11 +287,17 @@ def make_options(
             raise ValueError(f"{name}: expected True or False, got {flag!r}")
     nats = pf.FilterConfig.inconsistency_nats if model.robust else GAUSSIAN_INCONSISTENCY_NATS
     _not_text("ess_threshold", ess_threshold)
+    try:
+        ess_threshold = float(ess_threshold)
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"ess_threshold: expected a number in [0, 1], got {ess_threshold!r}"
+        ) from None
     config = pf.FilterConfig(
         model=model,
         num_particles=num_particles,
         resampling=resampling,
-        ess_threshold=float(ess_threshold),
+        ess_threshold=ess_threshold,
         reinit_after=reinit_after,
         keypoint_check=bool(keypoint_check),
         shift_check=bool(keypoint_check) and bool(shift_check),
@@ -920,9 +931,7 @@ class Tracker:
             template = template._replace(init_pose=None)
         elif init_pose is not None:
             _not_text("init_pose", init_pose)
-            template = contract.validate_sequence(
-                template._replace(init_pose=np.asarray(init_pose, float))
-            )
+            template = contract.validate_sequence(template._replace(init_pose=init_pose))
         opts = self._opts
         if init_std is not None:
             opts = opts._replace(init_std=_pair("init_std", init_std, DEFAULT_INIT_STD))
@@ -1122,7 +1131,10 @@ def _scene_template(scene, num_body: int | None, init_pose) -> Sequence:
         init_pose = scene.init_pose if init_pose is None else init_pose
     elif isinstance(scene, dict):
         get = scene.get
-        c = int(np.asarray(get("intrinsics")).shape[0]) if get("intrinsics") is not None else 0
+        try:  # a malformed value is named by the contract's checks below
+            c = int(np.shape(get("intrinsics"))[0])
+        except (IndexError, ValueError, TypeError):
+            c = 0
         num_body = DEFAULT_NUM_BODY if num_body is None else num_body
     else:
         raise ValueError(f"scene: expected a Sequence or a dict, got {type(scene).__name__}")
@@ -1139,7 +1151,7 @@ def _scene_template(scene, num_body: int | None, init_pose) -> Sequence:
         tip_valid=np.zeros((1, c), bool),
         body=np.zeros((1, c, num_body, 2)),
         body_valid=np.zeros((1, c, num_body), bool),
-        init_pose=None if init_pose is None else np.asarray(init_pose, float),
+        init_pose=init_pose,  # converted (and named when malformed) by the contract
     )
     for key in ("intrinsics", "extrinsics", "image_size", "needle_radius", "needle_arc"):
         if get(key) is None:
@@ -1156,10 +1168,13 @@ def frame_log_likelihood(
     scene: Scene,
     model: str | presets.ObservationModel = "2pt+em",
     params: ObsParams | None = None,
-    pixel_sigma=1.0,
+    pixel_sigma=None,
 ):
     """log p(o_t | pose) of one pose (6,) for one frame; differentiable (jax.grad) with
     respect to the pose, the scene (radius, intrinsics, ...) and the parameters.
+
+    The noise is ``params`` (an ``ObsParams``, e.g. ``default_obs_params``), or, without
+    it, ``pixel_sigma`` (px; None: 1.0) with the other parameters' defaults.
 
     ``frame`` and ``scene`` are device-side NamedTuples (``frames_from_sequence`` /
     ``frame_at`` / ``scene_from_sequence``); for ``nccs`` the frames must carry the
@@ -1167,12 +1182,23 @@ def frame_log_likelihood(
 
     Raises:
       ValueError: a pose that is not (6,), a stacked sequence of frames instead of one,
-        camera counts that differ, an ``nccs`` frame without its image, or a
-        ``pixel_sigma`` that is not positive (checked where it is a concrete value).
+        camera counts that differ, an ``nccs`` frame without its image, a ``frame`` or
+        ``scene`` of another type, both ``params`` and ``pixel_sigma``, or parameters
+        of the wrong shape or out of range (the ranges of ``check_obs_params`` and
+        ``pixel_sigma``, checked where the values are concrete, not traced).
     """
     from jaxneedle.geometry import so3
 
     model = presets.get_model(model)
+    if not isinstance(frame, Frame):
+        raise ValueError(
+            f"frame: expected a Frame (frame_at(frames_from_sequence(seq), t)), got "
+            f"{type(frame).__name__}"
+        )
+    if not isinstance(scene, Scene):
+        raise ValueError(
+            f"scene: expected a Scene (scene_from_sequence(seq)), got {type(scene).__name__}"
+        )
     pose = jnp.asarray(pose)  # first: a list has no dtype of its own
     pose = pose.astype(jnp.result_type(pose.dtype, jnp.float32))  # integers: float32
     if pose.shape != (6,):
@@ -1195,8 +1221,21 @@ def frame_log_likelihood(
             "frames_from_sequence(seq, needs_images=True)"
         )
     if params is None:
+        pixel_sigma = 1.0 if pixel_sigma is None else pixel_sigma
         if not isinstance(pixel_sigma, jax.core.Tracer):
             _check_sigma(pixel_sigma, num_cameras)
         params = default_obs_params(num_cameras, pixel_sigma, dtype=pose.dtype)
+    elif pixel_sigma is not None:
+        raise ValueError("pixel_sigma: expected None when params is given (params.sigma_px)")
+    elif not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(params)):
+        check_obs_params(params, num_cameras)  # a check only: the caller's dtypes stay
+    else:
+        for name, (pattern, *_) in _OBS_PARAM_RULES.items():
+            shape = tuple(num_cameras if d == "C" else d for d in pattern)
+            if np.shape(getattr(params, name)) != shape:
+                raise ValueError(
+                    f"obs_params.{name}: expected shape {shape}, got "
+                    f"{np.shape(getattr(params, name))}"
+                )
     feats = presets.prepare(model, frame, scene, params)
     return presets.log_likelihood(model, pose[:3], so3.exp(pose[3:]), frame, feats, scene, params)

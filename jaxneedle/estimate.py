@@ -95,7 +95,10 @@ def split_modes(quats: Array, weights: Array) -> tuple[Array, Array, Array]:
 
     for _ in range(KMEANS_ITERATIONS):
         _, _, sums = cluster_sums(dots(m_a) >= dots(m_b))
-        m_a = _unit(sums[0:3])
+        # A cluster can come out empty (identical particles, whose dots with the two
+        # seeds tie up to round-off): it keeps its centre, which must not become the
+        # zero vector (90 deg from every normal: a false second mode).
+        m_a = jnp.where(sums[3] > 0, _unit(sums[0:3]), m_a)
         m_b = jnp.where(sums[7] > 0, _unit(sums[4:7]), m_b)
     in_a = dots(m_a) >= dots(m_b)
     w_a, w_b, sums = cluster_sums(in_a)
@@ -110,6 +113,7 @@ def split_modes(quats: Array, weights: Array) -> tuple[Array, Array, Array]:
     bimodal = (
         (sep > MIN_MODE_SEPARATION_RAD)
         & (sep > SEPARATION_IN_SPREADS * spread_max)
+        & (mass_a > 0.0)
         & (mass_b > 0.0)
     )
     a_wins = mass_a >= mass_b

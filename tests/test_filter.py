@@ -170,6 +170,21 @@ def test_estimate_dominant_mode_not_average():
     assert np.allclose(sd[3:], 0.01, rtol=0.25) and np.allclose(sd[:3], 1e-4, rtol=0.25)
 
 
+def test_a_cloud_of_identical_particles_is_never_bimodal():
+    """All particles at one orientation: the 2-means' dots with its two seeds tie up to
+    round-off, one cluster can come out empty, and its centre used to become the zero
+    vector, 90 deg from every normal (a false second mode in some of these clouds;
+    ``track(seq, num_particles=1)`` flagged frames bimodal)."""
+    rng = np.random.default_rng(0)
+    quats = jax.vmap(_quat)(rng.normal(size=(100, 3)))
+    for n in (1, 7, 64, 299):
+        clouds = jnp.repeat(quats[:, None, :], n, axis=1)
+        weights = jnp.full((len(quats), n), 1.0 / n)
+        in_dom, dom_weight, bimodal = jax.jit(jax.vmap(estimate_lib.split_modes))(clouds, weights)
+        assert not bool(jnp.any(bimodal)), int(jnp.sum(bimodal))
+        assert bool(jnp.all(in_dom)) and bool(jnp.all(dom_weight == 1.0))
+
+
 # ----------------------------------------------------------------------------- convergence
 
 
@@ -473,6 +488,17 @@ def test_tracker_set_noise_takes_effect_at_the_next_update_without_compiling():
         tracker.reset(init_pose=seq.gt_pose[3], init_std=(0.0, 4.0))
     with pytest.raises(ValueError, match=r"^obs_params.outlier_prob: "):
         tracker.set_noise(obs_params=before.obs._replace(outlier_prob=1.5))
+    # The pixel_sigma range holds for obs_params too (1e-20 px made every frame a
+    # rejected update, 1e20 px ignored the detections unflagged), and text is refused.
+    for sigma in (np.full(2, 1e-20), np.full(2, 1e20)):
+        with pytest.raises(
+            ValueError,
+            match=r"^obs_params.sigma_px: expected finite values in "
+            r"\[0.001, 100000\]",
+        ):
+            tracker.set_noise(obs_params=before.obs._replace(sigma_px=sigma))
+    with pytest.raises(ValueError, match=r"^obs_params.outlier_prob: expected a number"):
+        tracker.set_noise(obs_params=before.obs._replace(outlier_prob="0.1"))
     with pytest.raises(ValueError, match=r"^pixel_sigma: expected None when obs_params"):
         tracker.set_noise(pixel_sigma=2.0, obs_params=before.obs)
     jax.tree_util.tree_map(np.testing.assert_array_equal, tracker.noise, before)
@@ -564,6 +590,21 @@ def test_weight_collapse_rejected_without_nan():
     assert np.all(np.isfinite(np.asarray(new.log_weight)))
 
 
+def test_tracker_names_a_malformed_init_pose_or_scene():
+    """Before, NumPy's own errors came out (``could not convert string to float``, an
+    inhomogeneous shape, ``tuple index out of range`` for a scalar intrinsics)."""
+    seq = simulate("paper", num_frames=3, seed=0, include_init_pose=True).sequence
+    ragged = [[0.0, 0.0, 0.05], [0.0, 0.0]]
+    for bad, match in (("abc", "got dtype <U3"), (ragged, "cannot convert to an array")):
+        with pytest.raises(ValueError, match=rf"^init_pose: .*{match}"):
+            jn.Tracker(seq, num_particles=10, init_pose=bad)
+    keys = ("intrinsics", "extrinsics", "image_size", "needle_radius", "needle_arc")
+    scene = {k: getattr(seq, k) for k in keys}
+    for value, match in ((5, r"expected shape \(C, 3, 3\), got \(\)"), ([[1.0]], r"got \(1, 1\)")):
+        with pytest.raises(ValueError, match=rf"^intrinsics: .*{match}"):
+            jn.Tracker({**scene, "intrinsics": value}, num_particles=10)
+
+
 def test_bad_options_rejected_before_tracing():
     sim = simulate(scene="paper", num_frames=2, seed=0, include_init_pose=True)
     for kwargs, field in [
@@ -577,6 +618,8 @@ def test_bad_options_rejected_before_tracing():
         ({"seed": 2**63}, "seed"),
         ({"pixel_sigma": "1.0"}, "pixel_sigma: expected a number"),  # NumPy would take it
         ({"ess_threshold": "0.5"}, "ess_threshold: expected a number"),
+        ({"ess_threshold": None}, r"ess_threshold: expected a number in \[0, 1\], got None"),
+        ({"ess_threshold": [0.5]}, r"ess_threshold: expected a number in \[0, 1\]"),
         ({"motion_std": ("1e-4", "1e-3")}, "motion_std"),
         ({"keypoint_check": "no"}, "keypoint_check: expected True or False"),
         ({"keypoint_check": 0}, "keypoint_check"),
@@ -649,6 +692,32 @@ def test_frame_log_likelihood_rejects_bad_input_with_the_field_named():
     mono = scene._replace(intrinsics=scene.intrinsics[:1], extrinsics=scene.extrinsics[:1])
     with pytest.raises(ValueError, match="^frame: 2 cameras, the scene has 1"):
         jn.frame_log_likelihood(pose, frame, mono)
+    # Other types and the params' checks (a sigma_px of 3 for 2 cameras was cut to 2, a
+    # negative one gave -inf, a pixel_sigma beside params was ignored).
+    det = contract.frame_detections(sim.sequence, 1)
+    with pytest.raises(ValueError, match=r"^frame: expected a Frame .*got dict"):
+        jn.frame_log_likelihood(pose, det, scene)
+    with pytest.raises(ValueError, match=r"^scene: expected a Scene .*got Sequence"):
+        jn.frame_log_likelihood(pose, frame, sim.sequence)
+    obs = jn.observations.default_obs_params(2)
+    for bad, match in [
+        (obs._replace(sigma_px=jnp.asarray([1.0, 2.0, 3.0])), r"^obs_params.sigma_px: .*shape"),
+        (obs._replace(sigma_px=jnp.asarray([1.0, -1.0])), r"^obs_params.sigma_px: expected"),
+        (obs._replace(outlier_prob=jnp.asarray(1.5)), r"^obs_params.outlier_prob: expected"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            jn.frame_log_likelihood(pose, frame, scene, "robust", bad)
+    with pytest.raises(ValueError, match=r"^pixel_sigma: expected None when params is given"):
+        jn.frame_log_likelihood(pose, frame, scene, "2pt+em", obs, pixel_sigma=2.0)
+    given = jn.frame_log_likelihood(pose, frame, scene, "2pt+em", obs)
+    assert float(given) == float(jn.frame_log_likelihood(pose, frame, scene))  # sigma 1 px
+    # under jax.grad w.r.t. the params only their shapes are checked
+    with pytest.raises(ValueError, match=r"^obs_params.sigma_px: expected shape \(2,\)"):
+        jax.grad(
+            lambda s: jn.frame_log_likelihood(
+                pose, frame, scene, "2pt+em", obs._replace(sigma_px=s)
+            )
+        )(jnp.ones(3))
     # under jax.grad the checks that need shapes only still run, and the value is unchanged
     grad = jax.grad(lambda p: jn.frame_log_likelihood(p, frame, scene))(jnp.asarray(pose))
     assert np.all(np.isfinite(np.asarray(grad)))

@@ -399,8 +399,8 @@ def test_bad_track_options_raise_before_tracing(kwargs, name):
     "name, value, fragment",
     [  # value: a function of the number of cameras C
         ("sigma_px", lambda c: [1.0] * (c + 1), r"expected shape \(\d,\) \(one per camera\)"),
-        ("sigma_px", lambda c: "C", "expected numbers, got 'C'"),
-        ("sigma_px", lambda c: [0.0] * c, r"expected finite values in \(0, inf\)"),
+        ("sigma_px", lambda c: "C", "expected a number, got 'C'"),
+        ("sigma_px", lambda c: [0.0] * c, r"expected finite values in \[0.001, 100000\]"),
         ("ep_std", lambda c: [2.0] * 4, r"expected shape \(5,\)"),
         ("pose_std", lambda c: [np.nan] * 6, "expected finite values"),
         ("outlier_prob", lambda c: 1.0, r"expected finite values in \[0, 1\)"),
