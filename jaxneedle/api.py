@@ -84,15 +84,19 @@ def scene_from_sequence(seq: Sequence, dtype=DTYPE) -> Scene:
     )
 
 
-def _images(seq: Sequence, needs_images: bool) -> np.ndarray:
-    t, c = seq.num_frames, seq.num_cameras
-    if not needs_images:
-        return np.zeros((t, c, 1, 1), np.float32)
-    if seq.detection_image is None:
+def _check_images(seq: Sequence, needs_images: bool) -> None:
+    if needs_images and seq.detection_image is None:
         raise ValueError(
             "detection_image: the nccs model needs the sequence's detection images "
             "(key detection_image, (T, C, H, W) uint8), got none"
         )
+
+
+def _images(seq: Sequence, needs_images: bool) -> np.ndarray:
+    t, c = seq.num_frames, seq.num_cameras
+    if not needs_images:
+        return np.zeros((t, c, 1, 1), np.float32)
+    _check_images(seq, needs_images)
     return _image_intensities(seq.detection_image)
 
 
@@ -711,6 +715,11 @@ def track_batch(
         and len({s.detection_image.shape[2:] for s in seqs if s.detection_image is not None}) > 1
     ):
         raise ValueError("detection_image: expected the same image size in every sequence")
+    for b, seq in enumerate(seqs):  # every host-side check before any start compiles
+        with _naming_sequence(b):
+            _check_images(seq, needs_images)
+            if seq.init_pose is None:
+                _first_initialisable_frame(seq)
     t_max = max(s.num_frames for s in seqs)
     total = -(-t_max // chunk_size) * chunk_size
     scenes, frames, masks, states = [], [], [], []

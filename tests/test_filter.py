@@ -638,7 +638,7 @@ def test_bad_options_rejected_before_tracing():
         jn.track_batch([sim.sequence] * 2, seed=api.MAX_SEED, num_particles=16)
 
 
-def test_track_batch_errors_say_which_sequence():
+def test_track_batch_errors_say_which_sequence(monkeypatch):
     good = simulate(scene="paper", num_frames=3, seed=0, include_init_pose=True).sequence
     no_start = good._replace(
         init_pose=None,
@@ -654,6 +654,20 @@ def test_track_batch_errors_say_which_sequence():
         jn.track_batch(good, num_particles=16)
     with pytest.raises(ValueError, match=r"^sequences\[2\]: init_pose: "):
         jn.track_batch([good, good, no_start], num_particles=16)
+    # ... before any sequence's start is built (the automatic start of sequences[0]
+    # compiled for 24 s before sequences[1]'s error, in a review's run).
+    started = []
+    monkeypatch.setattr(api, "initial_prior", lambda *a: started.append(a) or 1 / 0)
+    auto = good._replace(init_pose=None)
+    with pytest.raises(ValueError, match=r"^sequences\[1\]: init_pose: "):
+        jn.track_batch([auto, no_start], num_particles=16)
+    with pytest.raises(ValueError, match=r"^sequences\[1\]: detection_image: "):
+        jn.track_batch(
+            [good._replace(detection_image=np.zeros((3, 2, 256, 256), np.uint8)), good],
+            num_particles=16,
+            model="nccs",
+        )
+    assert started == []
     bad = good._replace(needle_radius=-1.0)
     with pytest.raises(contract.ContractError, match=r"^sequences\[1\]: needle_radius: "):
         jn.track_batch([good, bad], num_particles=16)
