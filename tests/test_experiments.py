@@ -212,7 +212,8 @@ def test_plots_are_written_atomically(tmp_path, monkeypatch):
 
     monkeypatch.setattr(matplotlib.figure.Figure, "savefig", half_savefig)
     broken = tmp_path / "broken"
-    with pytest.raises(OSError, match="disk full"):
+    # an OSError without a file name: the error names the plot being written
+    with pytest.raises(ValueError, match=r"^path: cannot write .*table1\.png.* \(disk full\)"):
         experiments._plots(cfg, cells, regrasp, broken)
     assert list(broken.iterdir()) == []
 
