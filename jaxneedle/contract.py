@@ -225,16 +225,23 @@ def _check_finite(name: str, arr: np.ndarray) -> None:
 FLOAT32_MAX = float(np.finfo(np.float32).max)
 
 
+def _refuse_beyond(name: str, arr: np.ndarray, limit: float, expected: str) -> None:
+    """ContractError naming the first entry of ``arr`` with ``|x| > limit``."""
+    big = np.abs(arr) > limit
+    if np.any(big):
+        where = tuple(int(i) for i in np.argwhere(big)[0])
+        raise ContractError(f"{name}: expected {expected}, got {arr[where]} at index {where}")
+
+
 def _check_float32_range(name: str, arr: np.ndarray) -> None:
     """Finite in float64 is not enough for what the filter reads in float32: a larger
     value turns into inf there (an action of 1e39 m gave NaN poses from then on)."""
-    big = np.abs(arr) > FLOAT32_MAX
-    if np.any(big):
-        where = tuple(int(i) for i in np.argwhere(big)[0])
-        raise ContractError(
-            f"{name}: expected values within float32 range (|x| <= {FLOAT32_MAX:.3g}; "
-            f"the filter computes in float32), got {arr[where]} at index {where}"
-        )
+    _refuse_beyond(
+        name,
+        arr,
+        FLOAT32_MAX,
+        f"values within float32 range (|x| <= {FLOAT32_MAX:.3g}; the filter computes in float32)",
+    )
 
 
 #: The largest position, translation, position increment or needle radius accepted, in
@@ -254,13 +261,12 @@ FOCAL_RANGE_PX = (1.0, 1e7)
 
 
 def _check_position_range(name: str, arr: np.ndarray) -> None:
-    big = np.abs(arr) > MAX_POSITION_M
-    if np.any(big):
-        where = tuple(int(i) for i in np.argwhere(big)[0])
-        raise ContractError(
-            f"{name}: expected positions within {MAX_POSITION_M:g} m of the origin (the "
-            f"filter computes in float32), got {arr[where]} at index {where}"
-        )
+    _refuse_beyond(
+        name,
+        arr,
+        MAX_POSITION_M,
+        f"positions within {MAX_POSITION_M:g} m of the origin (the filter computes in float32)",
+    )
 
 
 def _check_pose_range(name: str, arr: np.ndarray) -> None:
