@@ -870,7 +870,7 @@ class _Terminated(BaseException):
         self.signum = signum
 
 
-#: The termination signal received while the command ran (None: none), kept beside the
+#: The termination signals received while the command ran (empty: none), kept beside the
 #: exception: an exception raised where Python only prints it (a finaliser) is lost, and
 #: the command must still end as terminated.
 _received: list[int] = []
