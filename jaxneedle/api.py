@@ -219,10 +219,12 @@ _OBS_PARAM_RULES: dict[str, tuple[tuple, str, float, float]] = {
 }
 
 
-def check_obs_params(obs_params, num_cameras: int) -> ObsParams:
+def check_obs_params(obs_params, num_cameras: int, *, values: bool = True) -> ObsParams:
     """Validates user-given observation parameters (host side, before anything is
     traced): an ``ObsParams`` whose fields have the expected shapes and finite values in
-    range (``sigma_px`` one per camera).  Returns them as ``DTYPE`` arrays.
+    range (``sigma_px`` one per camera).  Returns them as ``DTYPE`` arrays.  With
+    ``values=False`` (parameters that are traced) only the type and the shapes are
+    checked, and ``obs_params`` is returned as it is.
 
     Raises:
       ValueError: naming the field, e.g. ``"obs_params.sigma_px: expected shape (2,)
@@ -237,22 +239,26 @@ def check_obs_params(obs_params, num_cameras: int) -> ObsParams:
     for name, (pattern, text, low, high) in _OBS_PARAM_RULES.items():
         field = f"obs_params.{name}"
         given = getattr(obs_params, name)
-        _not_text(field, given)
-        try:
-            value = np.asarray(given, np.float64)
-        except (TypeError, ValueError):
-            raise ValueError(f"{field}: expected numbers, got {given!r}") from None
+        if values:
+            _not_text(field, given)
+            try:
+                value = np.asarray(given, np.float64)
+            except (TypeError, ValueError):
+                raise ValueError(f"{field}: expected numbers, got {given!r}") from None
         shape = tuple(num_cameras if d == "C" else d for d in pattern)
-        if value.shape != shape:
+        got = value.shape if values else np.shape(given)
+        if got != shape:
             per = " (one per camera)" if pattern == ("C",) else ""
-            raise ValueError(f"{field}: expected shape {shape}{per}, got {value.shape}")
+            raise ValueError(f"{field}: expected shape {shape}{per}, got {got}")
+        if not values:
+            continue
         closed_low, closed_high = text[0] == "[", text[-1] == "]"
         ok = np.isfinite(value) & (value >= low if closed_low else value > low)
         ok &= value <= high if closed_high else value < high
         if not np.all(ok):
             raise ValueError(f"{field}: expected finite values in {text}, got {value.tolist()}")
         out[name] = jnp.asarray(value, DTYPE)
-    return ObsParams(**out)
+    return ObsParams(**out) if values else obs_params
 
 
 def make_options(
@@ -1236,15 +1242,8 @@ def frame_log_likelihood(
         params = default_obs_params(num_cameras, pixel_sigma, dtype=pose.dtype)
     elif pixel_sigma is not None:
         raise ValueError("pixel_sigma: expected None when params is given (params.sigma_px)")
-    elif not any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(params)):
-        check_obs_params(params, num_cameras)  # a check only: the caller's dtypes stay
-    else:
-        for name, (pattern, *_) in _OBS_PARAM_RULES.items():
-            shape = tuple(num_cameras if d == "C" else d for d in pattern)
-            if np.shape(getattr(params, name)) != shape:
-                raise ValueError(
-                    f"obs_params.{name}: expected shape {shape}, got "
-                    f"{np.shape(getattr(params, name))}"
-                )
+    else:  # a check only: the caller's params (and dtypes) are used
+        traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(params))
+        check_obs_params(params, num_cameras, values=not traced)
     feats = presets.prepare(model, frame, scene, params)
     return presets.log_likelihood(model, pose[:3], so3.exp(pose[3:]), frame, feats, scene, params)

@@ -255,8 +255,9 @@ MIN_RADIUS_M = 1e-6
 #: a much longer one overflows the float32 quaternion exponential (an action's
 #: rotation of 1e20 rad gave NaN orientations from that frame on).
 MAX_ROTATION_RAD = 2.0 * np.pi
-#: Focal lengths accepted (px).  Outside, a needle projects to far below a pixel or far
-#: beyond any image (fx = 1e-30 or 1e30 made every frame unreadable).
+#: Focal lengths accepted (px); the upper end also bounds the skew and the principal
+#: point.  Outside, a needle projects to far below a pixel or far beyond any image
+#: (fx = 1e-30 or 1e30 made every frame unreadable).
 FOCAL_RANGE_PX = (1.0, 1e7)
 
 
@@ -394,12 +395,12 @@ def _check_intrinsics(K: np.ndarray) -> None:
                 f"intrinsics: camera {c}: expected focal lengths in [{lo:g}, {hi:g}] px, "
                 f"got fx={fx:.6g}, fy={fy:.6g}"
             )
-        big = np.abs(K[c, :2, 1:]) > MAX_PIXEL_MAGNITUDE * 10
-        if np.any(big):
-            raise ContractError(
-                f"intrinsics: camera {c}: expected a skew and principal point within "
-                f"{MAX_PIXEL_MAGNITUDE * 10:g} px, got {K[c, :2, 1:].tolist()}"
-            )
+        _refuse_beyond(
+            f"intrinsics: camera {c}",
+            K[c, :2, 1:],
+            FOCAL_RANGE_PX[1],
+            f"a skew and principal point within {FOCAL_RANGE_PX[1]:g} px",
+        )
 
 
 def _check_extrinsics(T: np.ndarray) -> None:
