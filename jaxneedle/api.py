@@ -47,6 +47,16 @@ DEFAULT_REINIT_AFTER = 3
 #: ``pixel_sigma`` half the real noise about a third of clean frames are flagged: the
 #: detections disagree with the noise model.
 GAUSSIAN_INCONSISTENCY_NATS = 3.0
+#: The track-loss threshold of the ellipse-parameter models (``1pt+ep``, ``2pt+ep``): each
+#: weighed ellipse fit counts as one observation whose deficit is half a chi-square with
+#: five degrees of freedom under the linearised fit covariance, and more for the short
+#: arcs' wild fits.  Clean frames of the paper scene (sigma 0.5-1.5 px, static and
+#: moving, N = 1000, 720 frames per model) sit at 1.4 on average, 4.5-5.5 at the 99th
+#: percentile, at most 13.9, and 3 flagged 5-7 % of them.  With 8, 4 of 960 other clean
+#: frames of ``1pt+ep`` were flagged and none of ``2pt+ep``, and the errors were those of
+#: the filter without the test; every frame of a tail / tip swap was flagged (README,
+#: Reliability).
+EP_INCONSISTENCY_NATS = 8.0
 #: Tempered update of a frame flagged inconsistent (``FilterConfig.inconsistent_ess_floor``)
 #: for the same Gaussian models: the frame's likelihood is raised to the power that keeps
 #: half the prediction's ESS.  One wrong detection then moves the cloud a little instead
@@ -295,7 +305,12 @@ def make_options(
     for name, flag in (("keypoint_check", keypoint_check), ("shift_check", shift_check)):
         if not isinstance(flag, bool | np.bool_):
             raise ValueError(f"{name}: expected True or False, got {flag!r}")
-    nats = pf.FilterConfig.inconsistency_nats if model.robust else GAUSSIAN_INCONSISTENCY_NATS
+    if model.robust:
+        nats = pf.FilterConfig.inconsistency_nats
+    elif model.ellipse:
+        nats = EP_INCONSISTENCY_NATS
+    else:
+        nats = GAUSSIAN_INCONSISTENCY_NATS
     _not_text("ess_threshold", ess_threshold)
     try:
         ess_threshold = float(ess_threshold)
@@ -1177,6 +1192,24 @@ def _scene_template(scene, num_body: int | None, init_pose) -> Sequence:
 # --------------------------------------------------------------------------- likelihood
 
 
+def _check_valid_pixels_finite(frame: Frame) -> None:
+    """A concrete frame whose valid slot holds a NaN or infinite pixel is refused (its
+    log-likelihood would be -inf with a NaN gradient); traced frames are not checked.
+    ``frames_from_sequence`` never builds one: the contract marks such pixels invalid."""
+    for name in ("tail", "tip", "body"):
+        px, valid = getattr(frame, f"{name}_px"), getattr(frame, f"{name}_valid")
+        if isinstance(px, jax.core.Tracer) or isinstance(valid, jax.core.Tracer):
+            continue
+        bad = np.asarray(valid, bool)[..., None] & ~np.isfinite(np.asarray(px))
+        if np.any(bad):
+            where = tuple(int(i) for i in np.argwhere(bad)[0][:-1])
+            raise ValueError(
+                f"frame.{name}_px: expected finite pixels where {name}_valid is True, got "
+                f"{np.asarray(px)[where].tolist()} at index {where}; mark the point invalid "
+                "(frames_from_sequence does)"
+            )
+
+
 def frame_log_likelihood(
     pose,
     frame: Frame,
@@ -1198,7 +1231,8 @@ def frame_log_likelihood(
     Raises:
       ValueError: a pose that is not (6,), a stacked sequence of frames instead of one,
         camera counts that differ, an ``nccs`` frame without its image, a ``frame`` or
-        ``scene`` of another type, both ``params`` and ``pixel_sigma``, or parameters
+        ``scene`` of another type, a NaN or infinite pixel in a valid slot of a concrete
+        frame, both ``params`` and ``pixel_sigma``, or parameters
         of the wrong shape or out of range (the ranges of ``check_obs_params`` and
         ``pixel_sigma``, checked where the values are concrete, not traced).
     """
@@ -1235,6 +1269,7 @@ def frame_log_likelihood(
             "frame: the nccs model needs the detection images; build the frames with "
             "frames_from_sequence(seq, needs_images=True)"
         )
+    _check_valid_pixels_finite(frame)
     if params is None:
         pixel_sigma = 1.0 if pixel_sigma is None else pixel_sigma
         if not isinstance(pixel_sigma, jax.core.Tracer):

@@ -23,13 +23,15 @@ from jax.scipy.special import logsumexp
 from jaxneedle import estimate as estimate_lib
 from jaxneedle import motion, resampling
 from jaxneedle.geometry import fastmath, so3
-from jaxneedle.observations import densities, fps, presets
+from jaxneedle.observations import densities, ep, fps, presets
 from jaxneedle.observations.params import ObsParams
 from jaxneedle.observations.view import needle_view
 from jaxneedle.types import Frame, Scene
 
 # Status bit flags of StepInfo.status.
-STATUS_NO_DETECTIONS = 1  #: nothing valid: prediction only
+#: nothing the model can use: no valid detection, or (``pose``) no pose reconstructed
+#: from them, or (``nccs``) an empty detection image; the frame is prediction only.
+STATUS_NO_DETECTIONS = 1
 STATUS_WEIGHT_COLLAPSE = 2  #: every particle had zero likelihood: update rejected
 STATUS_RESAMPLED = 4
 STATUS_BIMODAL = 8  #: two separated modes; the estimate is the dominant one
@@ -99,8 +101,8 @@ class FilterConfig:
     #: Track-loss detection: a frame is flagged ``STATUS_INCONSISTENT`` when its
     #: log-evidence lies more than this many nats per observation below the zero-residual
     #: reference (``evidence_deficit``).  Clean runs stay near 1-2 nats per observation;
-    #: a lost track (or a detector fault) goes far above.  Only the point and body terms
-    #: have a reference: models with an ellipse, pose or nccs term never flag.
+    #: a lost track (or a detector fault) goes far above.  The point, body and ellipse
+    #: terms have a reference: models with a pose or nccs term never flag.
     inconsistency_nats: float = 8.0
     #: Track-loss detection for outlier-robust models (``model.robust``): also flag a
     #: frame (``STATUS_KEYPOINTS_UNEXPLAINED`` and ``STATUS_INCONSISTENT``) when the
@@ -294,9 +296,13 @@ def particle_log_likelihoods(
     scene: Scene,
     obs: ObsParams,
     model: presets.ObservationModel,
+    feats: presets.Features | None = None,
 ) -> tuple[Array, Array]:
-    """(N,) log-likelihoods of all particles for one frame, and the observation count."""
-    feats = presets.prepare(model, frame, scene, obs)
+    """(N,) log-likelihoods of all particles for one frame, and the observation count.
+
+    ``feats``: the frame's ``presets.prepare`` (computed here if None)."""
+    if feats is None:
+        feats = presets.prepare(model, frame, scene, obs)
     rotations = jax.vmap(so3.matrix_from_quat)(quats)
 
     def one(p, r):
@@ -322,18 +328,26 @@ def jitter_covariance(cov: Array, bandwidth: float) -> Array:
 
 
 def has_reference(model: presets.ObservationModel) -> bool:
-    """Whether ``reference_log_likelihood`` covers every term of ``model`` (point and
-    body terms only; the ellipse, pose and nccs terms have no zero-residual peak)."""
-    return not (model.ellipse or model.pose or model.nccs)
+    """Whether ``reference_log_likelihood`` covers every term of ``model`` (point, body
+    and ellipse terms; the pose and nccs terms have no zero-residual peak)."""
+    return not (model.pose or model.nccs)
 
 
 def reference_log_likelihood(
-    frame: Frame, scene: Scene, obs: ObsParams, model: presets.ObservationModel
+    frame: Frame,
+    scene: Scene,
+    obs: ObsParams,
+    model: presets.ObservationModel,
+    feats: presets.Features | None = None,
 ) -> Array:
     """The log-likelihood of a perfect explanation of the frame: every valid tail, tip
-    and body detection with zero residual (the peak of each term's density, outlier
-    mixture included).  Under the noise model the log-likelihood at the true pose is
-    this minus half a chi-square with one degree of freedom per residual coordinate.
+    and body detection, and every weighed ellipse fit, with zero residual (the peak of
+    each term's density, outlier mixture included).  Under the noise model the
+    log-likelihood at the true pose is this minus half a chi-square with one degree of
+    freedom per residual coordinate.
+
+    ``feats``: the frame's ``presets.prepare``, used for the ellipse fits (computed here
+    if None).
     """
     ref = jnp.zeros((), obs.sigma_px.dtype)
     sigma = obs.sigma_px
@@ -368,6 +382,9 @@ def reference_log_likelihood(
                 body_peak = densities.with_outliers(body_peak, obs.outlier_prob, -log_len)
             body_peak = body_peak[:, None]
         ref += jnp.sum(jnp.where(body_valid, body_peak, 0.0))
+    if model.ellipse:  # the Gaussian's peak per camera whose fit is weighed
+        fits = ep.prepare_ep(presets.zero_invalid(frame), obs) if feats is None else feats.ellipse
+        ref += jnp.sum(jnp.where(fits.ok, fits.log_norm, 0.0))
     return ref
 
 
@@ -645,19 +662,21 @@ def _consistency(
     scene: Scene,
     params: FilterParams,
     config: FilterConfig,
+    feats: presets.Features | None = None,
 ) -> tuple[Array, Array, Array, Array]:
     """The track-loss test: (updated consecutive-inconsistent counter, inconsistent,
     evidence-shift alarm, updated shift statistics).
 
     ``log_z`` is the frame's log-evidence (-inf on a weight collapse); ``keypoints_off``
     the keypoint test's verdict (``keypoints_unexplained``; False where it does not
-    run).  Frames without detections leave the counter as it is.
+    run); ``feats`` the frame's ``presets.prepare``.  Frames without detections leave
+    the counter as it is.
     """
     lost_frames = jnp.asarray(lost_frames, jnp.int32)
     no_alarm = jnp.zeros((), bool)
     if not has_reference(config.model):
         return lost_frames, no_alarm, no_alarm, shift_stats
-    reference = reference_log_likelihood(frame, scene, params.obs, config.model)
+    reference = reference_log_likelihood(frame, scene, params.obs, config.model, feats)
     deficit = evidence_deficit(lax.stop_gradient(log_z), reference, num_obs)
     shifted = no_alarm
     if _checks_shift(config):
@@ -707,7 +726,12 @@ def _update(
         params.motion_std,
         state.jitter_cov if config.jitter_scale > 0.0 else None,
     )
-    ll, num_obs = particle_log_likelihoods(positions, quats, frame, scene, params.obs, config.model)
+    # The frame's features once, for the likelihood and the track-loss test's reference
+    # (the ellipse fits: XLA kept two copies when each computed its own).
+    feats = presets.prepare(config.model, frame, scene, params.obs)
+    ll, num_obs = particle_log_likelihoods(
+        positions, quats, frame, scene, params.obs, config.model, feats
+    )
     ll = resampling.sanitize(ll)
     lw_prev, _ = resampling.normalize(state.log_weight)
     joint = lw_prev + ll
@@ -730,6 +754,7 @@ def _update(
         scene,
         params,
         config,
+        feats,
     )
     ess_full = resampling.ess(lw)
     ess = ess_full

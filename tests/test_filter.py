@@ -735,6 +735,19 @@ def test_frame_log_likelihood_rejects_bad_input_with_the_field_named():
     # under jax.grad the checks that need shapes only still run, and the value is unchanged
     grad = jax.grad(lambda p: jn.frame_log_likelihood(p, frame, scene))(jnp.asarray(pose))
     assert np.all(np.isfinite(np.asarray(grad)))
+    # A NaN or infinite pixel in a valid slot (it gave -inf and a NaN gradient); in an
+    # invalid slot it is fine (tests/test_differentiable.py).
+    assert bool(frame.body_valid[1, 2])
+    for field, value, match in [
+        ("tail_px", frame.tail_px.at[0, 1].set(jnp.nan), r"^frame.tail_px: .*index \(0,\)"),
+        ("body_px", frame.body_px.at[1, 2, 0].set(jnp.inf), r"^frame.body_px: .*index \(1, 2\)"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            jn.frame_log_likelihood(pose, frame._replace(**{field: value}), scene)
+    hidden = frame._replace(
+        tip_px=frame.tip_px.at[1].set(jnp.nan), tip_valid=frame.tip_valid.at[1].set(False)
+    )
+    assert np.isfinite(float(jn.frame_log_likelihood(pose, hidden, scene)))
 
 
 def test_empty_info_matches_step_structure():

@@ -245,6 +245,57 @@ def test_reference_is_the_zero_residual_peak_of_2pt_em():
     assert abs(chi2 - dof) < 5.0 * np.sqrt(2.0 * dof), (chi2, dof)
 
 
+@pytest.mark.parametrize("model", ["1pt+ep", "2pt+ep"])
+def test_reference_of_the_ep_models_is_their_zero_residual_peak(model):
+    """Noise-free detections: the fit is exact, so at the true pose every residual is 0
+    and the log-likelihood reaches the reference; perturbed poses stay below it."""
+    seq = simulate("paper", motion="moving", num_frames=6, sigma_px=0.0, seed=3).sequence
+    scene = api.scene_from_sequence(seq)
+    frames = api.frames_from_sequence(seq)
+    obs = api.make_options(seq.num_cameras, model, N).params.obs
+    m = pf.presets.get_model(model)
+    assert pf.has_reference(m)
+    ref = np.asarray(_ref_batched(frames, scene, obs, m), np.float64)
+    feats = jax.vmap(lambda f: pf.ep.prepare_ep(f, obs))(frames)
+    assert np.all(np.asarray(feats.ok))  # both cameras' fits weighed in every frame
+
+    def ll(poses):
+        return np.asarray(
+            jax.vmap(lambda p, f: api.frame_log_likelihood(p, f, scene, model, obs))(
+                jnp.asarray(poses, jnp.float32), frames
+            ),
+            np.float64,
+        )
+
+    at_truth = ll(seq.gt_pose)
+    np.testing.assert_allclose(at_truth, ref, atol=0.05)
+    # The peak is what the density's terms add up to (float64): -log(2 pi sigma^2) per
+    # valid point, -0.5 log det(2 pi S) per weighed fit.
+    sigma = np.asarray(obs.sigma_px, np.float64)
+    points = seq.tail_valid * 1.0 + (seq.tip_valid if m.tip else 0.0)
+    expected = -np.sum(points * np.log(2 * np.pi * sigma**2), axis=1) + np.sum(
+        np.asarray(feats.log_norm, np.float64), axis=1
+    )
+    np.testing.assert_allclose(ref, expected, rtol=1e-5, atol=1e-3)
+    off = seq.gt_pose + np.array([3e-4, 0.0, 0.0, 0.0, 0.02, 0.0])
+    assert np.all(ll(off) < ref - 1.0)
+
+
+@pytest.mark.parametrize("model", ["1pt+ep", "2pt+ep"])
+def test_ep_models_flag_a_tail_tip_swap_and_not_clean_frames(model):
+    """Before the ellipse term had a reference the EP models never flagged a frame: a
+    swap of tail and tip took 2pt+ep several mm off with every frame reported clean."""
+    clean = _track(_sim(None).sequence, model)
+    assert not np.any(clean.status & pf.STATUS_INCONSISTENT), np.flatnonzero(clean.status)
+    sim = _sim(FAULTS["swap"])
+    r = _track(sim.sequence, model)
+    _assert_finite_result(r)
+    flagged = (r.status & pf.STATUS_INCONSISTENT) > 0
+    assert np.count_nonzero(flagged[20:30]) >= 8 and not np.any(flagged[:20]), np.flatnonzero(
+        flagged
+    )
+
+
 def test_evidence_deficit_edge_cases():
     ref = jnp.asarray(-10.0)
     assert float(pf.evidence_deficit(jnp.asarray(-20.0), ref, jnp.asarray(5))) == 2.0
