@@ -10,9 +10,11 @@ observation below the zero-residual reference.  This script runs each threshold 
   flagged, the largest position error during the swap and the mean error over frames
   30-39.
 
-"off" is a threshold of 1e9 nats: no frame is ever flagged, as before the ellipse term
-had a reference.  The threshold is set through ``api.EP_INCONSISTENCY_NATS``, which
-``api.make_options`` reads on every call (each value compiles its own step).
+"off" is a threshold of 1e9 nats, the filter from before the ellipse term had a
+reference: only a weight collapse (an infinite deficit) would be flagged, and the
+script counts the flags it reports.  The threshold is set through
+``api.EP_INCONSISTENCY_NATS``, which ``api.make_options`` reads on every call (each
+value compiles its own step).
 
 Usage: ``python benchmarks/ep_flags.py [--seeds 4] [--particles 1000] [--out FILE]``
 """
