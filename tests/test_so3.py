@@ -201,24 +201,21 @@ def test_log_relative_jacobian_equals_that_of_log_of_the_product(x64):
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), atol=1e-9, rtol=1e-9)
 
 
-@pytest.mark.parametrize("dtype", ["float32", "float64"])
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
 def test_log_relative_jacobian_at_90_degree_ties(dtype):
     """A 90 deg rotation about an axis ties two Shepperd candidates (and |y| = |x| in the
     angle's arctan2): the Jacobian of log(exp(w)) must still be the identity (float32:
     the polynomial arctan2, whose min / max once dropped a derivative there)."""
-    with jax.enable_x64(dtype == "float64"):  # float64 exists only with x64 on
+    with jax.enable_x64(dtype == jnp.float64):  # float64 exists only with x64 on
+        eye = jnp.eye(3, dtype=dtype)
+        atol = 1e-5 if dtype == jnp.float32 else 1e-12
         for axis in range(3):
             for angle in (PI / 2, -PI / 2):
                 w = np.zeros(3)
                 w[axis] = angle
-                eye = jnp.eye(3, dtype=dtype)
-                jac = jax.jacfwd(lambda v, eye=eye: so3.log_relative(so3.exp(v), eye))(
-                    jnp.asarray(w, dtype)
-                )
+                jac = jax.jacfwd(lambda v: so3.log_relative(so3.exp(v), eye))(jnp.asarray(w, dtype))
                 assert jac.dtype == dtype
-                np.testing.assert_allclose(
-                    np.asarray(jac), np.eye(3), atol=1e-5 if dtype == "float32" else 1e-12
-                )
+                np.testing.assert_allclose(np.asarray(jac), np.eye(3), atol=atol)
 
 
 def test_fast_arctan2_gradient_at_ties_matches_jnp():
