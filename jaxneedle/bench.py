@@ -475,7 +475,7 @@ def bench_breakdown(num_particles: int = 5000, model: str = "2pt+em", repeats: i
         return s.position[idx], s.quat[idx]
 
     stages = [
-        ("noise: 6N normals", lambda k, s: prng.normal(k, (n, 6))),
+        ("noise: 6N normals", lambda k, s: prng.normal_columns(k, (n, 6))),
         (
             "motion (incl. noise and jitter)",
             lambda k, s: motion.sample_motion(

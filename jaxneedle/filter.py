@@ -713,9 +713,18 @@ class _Updated(NamedTuple):
 
 
 def _update(
-    state: FilterState, frame: Frame, scene: Scene, params: FilterParams, config: FilterConfig
+    state: FilterState,
+    frame: Frame,
+    scene: Scene,
+    params: FilterParams,
+    config: FilterConfig,
+    batched: bool = False,
 ) -> _Updated:
-    """sampleMotion, probObsModel, normalizeWeights and the track-loss test."""
+    """sampleMotion, probObsModel, normalizeWeights and the track-loss test.
+
+    ``batched`` (static): the caller vmaps this over sequences; it picks the motion
+    noise's faster layout (``motion.sample_motion``'s ``vmapped``), nothing else.
+    """
     state = _complete(state)
     key, k_motion, k_resample = jax.random.split(state.key, 3)
     positions, quats = motion.sample_motion(
@@ -725,6 +734,7 @@ def _update(
         frame.action,
         params.motion_std,
         state.jitter_cov if config.jitter_scale > 0.0 else None,
+        vmapped=batched,
     )
     # The frame's features once, for the likelihood and the track-loss test's reference
     # (the ellipse fits: XLA kept two copies when each computed its own).
@@ -834,7 +844,12 @@ def _needs_anneal(u: _Updated, config: FilterConfig) -> Array:
 
 
 def _apply_anneal(
-    u: _Updated, frame: Frame, scene: Scene, params: FilterParams, config: FilterConfig
+    u: _Updated,
+    frame: Frame,
+    scene: Scene,
+    params: FilterParams,
+    config: FilterConfig,
+    batched: bool = False,
 ) -> _Updated:
     """The annealed update (``FilterConfig.anneal_below``): from the prediction, stage by
     stage, reweight by ``delta * log p(o | x)``; until the exponents reach 1, resample,
@@ -847,7 +862,7 @@ def _apply_anneal(
     then explains it, its posterior mean log-likelihood within ``inconsistency_nats`` per
     observation of the reference, and the annealed update is kept with the flag cleared.
     Otherwise (a wrong detection that no pose explains) the frame keeps its tempered
-    update and its flag."""
+    update and its flag.  ``batched``: as in ``_update``."""
     n = config.num_particles
     dtype = u.log_weight.dtype
     resampler = resampling.get_resampler(config.resampling)
@@ -864,7 +879,13 @@ def _apply_anneal(
         idx = resampler(k_idx, lw)
         new_lw = _resampled_log_weights(lw, idx, config)
         pos, quat = motion.sample_motion(
-            k_jit, pos[idx], quat[idx], zeros6, zeros6, jitter_covariance(cov, bandwidth)
+            k_jit,
+            pos[idx],
+            quat[idx],
+            zeros6,
+            zeros6,
+            jitter_covariance(cov, bandwidth),
+            vmapped=batched,
         )
         ll, _ = particle_log_likelihoods(pos, quat, frame, scene, params.obs, config.model)
         return pos, quat, new_lw, resampling.sanitize(ll)
@@ -1129,13 +1150,15 @@ def step_batch(
     ``step``'s.
     """
     frames = jax.vmap(presets.zero_invalid)(frames)
-    u = jax.vmap(lambda st, fr, sc: _update(st, fr, sc, params, config))(states, frames, scenes)
+    u = jax.vmap(lambda st, fr, sc: _update(st, fr, sc, params, config, batched=True))(
+        states, frames, scenes
+    )
     real = jnp.ones(u.num_obs.shape, bool) if mask is None else jnp.asarray(mask, bool)
     if _anneals(config):
         need_anneal = jax.vmap(lambda v: _needs_anneal(v, config))(u) & real
         b = need_anneal.shape[0]
         u = _apply_where_needed(
-            lambda a, f, c: _apply_anneal(a, f, c, params, config),
+            lambda a, f, c: _apply_anneal(a, f, c, params, config, batched=True),
             need_anneal,
             u,
             frames,

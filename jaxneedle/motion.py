@@ -85,7 +85,11 @@ def perturb_left(positions: Array, quats: Array, delta: Array) -> tuple[Array, A
     Component by component, with one stack at the end: XLA (CPU) then fuses it into one
     loop; reductions over the small trailing axes would each become a separate kernel.
     """
-    d = [delta[..., k] for k in range(6)]
+    return _perturb_left_rows(positions, quats, [delta[..., k] for k in range(6)])
+
+
+def _perturb_left_rows(positions: Array, quats: Array, d: list) -> tuple[Array, Array]:
+    """``perturb_left`` with the increment given as its six (N,) components."""
     q = tuple(quats[..., k] for k in range(4))
     dq = _quat_exp_components(d[3], d[4], d[5])
     new_q = _quat_normalize_components(_quat_multiply_components(dq, q))
@@ -142,6 +146,7 @@ def sample_motion(
     action: Array,
     motion_std: Array,
     extra_cov: Array | None = None,
+    vmapped: bool = False,
 ) -> tuple[Array, Array]:
     """Move all N particles (positions (N, 3), quats (N, 4)); ``propagate`` for each.
 
@@ -154,19 +159,36 @@ def sample_motion(
     ``N(0, diag(motion_std^2) + extra_cov)``.  For the rotation this composes the two
     left perturbations as ``exp(a + w + j)`` rather than ``exp(a + w) exp(j)``; the
     difference is second order (``|a + w| |j| / 2``, ~1e-6 rad at typical sizes).
+
+    ``vmapped`` (static): the caller vmaps this over sequences (``filter.step_batch``).
+    It picks the layout of the noise, for speed only (the same numbers).  One sequence
+    draws it as six contiguous (N,) rows (``prng.normal_columns``): the quaternion update
+    reads every component for every particle, and strided reads of an (N, 6) array kept
+    XLA:CPU from vectorising its loops.  Under ``vmap`` the same rows made XLA fuse the
+    hash into the update's loops instead of reading the drawn noise (a slower batched
+    step), so there the noise stays an (N, 6) array, read column by column.
     """
-    noise = prng.normal(key, (positions.shape[0], 6), positions.dtype)
+    n = positions.shape[0]
     if extra_cov is None:
         scale = jnp.diag(motion_std)
     else:
         scale = psd_cholesky(jnp.diag(motion_std * motion_std) + extra_cov)
-    # noise @ scale^T as six broadcast multiply-adds (XLA:CPU's dot for a (N, 6) x (6, 6)
-    # product was slower), and the moved particles materialised behind an optimisation
-    # barrier: without it XLA re-fuses the draws and the quaternion product into each of
-    # their many consumers (likelihood, estimate, resampling gather).
-    scale_t = scale.T
-    delta = action + sum(noise[:, j, None] * scale_t[j] for j in range(6))
-    return lax.optimization_barrier(perturb_left(positions, quats, delta))
+    # noise scale^T as broadcast multiply-adds (XLA:CPU's dot for a (N, 6) x (6, 6)
+    # product was slower), all six terms though scale is triangular: without the zero
+    # terms the increments got cheap enough for XLA to fuse the hash into each of their
+    # consumers, and a frame took 3x as long (benchmarks/README.md).
+    if vmapped:
+        noise = prng.normal(key, (n, 6), positions.dtype)
+        scale_t = scale.T
+        rows = action + sum(noise[:, j, None] * scale_t[j] for j in range(6))
+        delta = [rows[:, k] for k in range(6)]
+    else:
+        noise = prng.normal_columns(key, (n, 6), positions.dtype)  # (6, N)
+        delta = [action[k] + sum(noise[j] * scale[k, j] for j in range(6)) for k in range(6)]
+    # The moved particles behind an optimisation barrier: without it XLA re-fuses the
+    # draws and the quaternion product into each of their many consumers (likelihood,
+    # estimate, resampling gather).
+    return lax.optimization_barrier(_perturb_left_rows(positions, quats, delta))
 
 
 def default_motion_std(pos_m: float = 1e-4, rot_rad: float = 1e-3, dtype=jnp.float32) -> Array:

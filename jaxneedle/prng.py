@@ -64,13 +64,19 @@ def random_bits(key: Array, shape: tuple[int, ...]) -> Array:
     """uint32 bits of ``shape``: ``jax.random.bits(key, shape)`` (partitionable threefry:
     the flat index i is the counter pair (i >> 32, i & 0xffffffff), and the two output
     words are xor-ed).  ``key``: a threefry key."""
-    size = math.prod(shape)
-    if size >= 2**32:
+    _check_size(shape)
+    return _bits_at(key, lax.iota(jnp.uint32, math.prod(shape)).reshape(shape))
+
+
+def _check_size(shape: tuple[int, ...]) -> None:
+    if math.prod(shape) >= 2**32:
         raise ValueError(f"shape: expected fewer than 2**32 elements, got {shape}")
+
+
+def _bits_at(key: Array, counters: Array) -> Array:
+    """The stream's uint32 words at flat indices ``counters`` (< 2**32)."""
     key_data = jax.random.key_data(key)
-    lo = lax.iota(jnp.uint32, size).reshape(shape)
-    hi = jnp.zeros(shape, jnp.uint32)
-    y1, y2 = threefry2x32(key_data[0], key_data[1], hi, lo)
+    y1, y2 = threefry2x32(key_data[0], key_data[1], jnp.zeros_like(counters), counters)
     return y1 ^ y2
 
 
@@ -123,6 +129,33 @@ def normal(key: Array, shape: tuple[int, ...] = (), dtype=jnp.float32) -> Array:
     round-off (``erfinv`` above instead of ``lax.erf_inv``)."""
     if not _fast_path(key, dtype):
         return jax.random.normal(key, shape, dtype)
+    return _normal_from_bits(random_bits(key, shape))
+
+
+def normal_columns(key: Array, shape: tuple[int, int], dtype=jnp.float32) -> Array:
+    """``normal(key, shape).T`` for a 2-D ``shape`` (n, m), bit for bit: the m columns of
+    the (n, m) draw as m contiguous rows of n.
+
+    The same numbers in the layout a consumer of whole columns wants.  On the CPU,
+    reading a column of an (n, m) array is a strided load, and a loop over particles
+    that reads several columns does not vectorise: the motion step's quaternion update,
+    which reads all six noise columns, ran several times slower that way
+    (``benchmarks/README.md``).  Here each element hashes its own flat index
+    ``i m + j`` of the (n, m) stream, so only the layout differs, not the law.
+    """
+    if len(shape) != 2:
+        raise ValueError(f"shape: expected a 2-D shape (n, m), got {shape}")
+    n, m = shape
+    if not _fast_path(key, dtype):
+        return jax.random.normal(key, shape, dtype).T
+    _check_size(shape)
+    counters = lax.broadcasted_iota(jnp.uint32, (m, n), 1) * np.uint32(m) + lax.broadcasted_iota(
+        jnp.uint32, (m, n), 0
+    )
+    return _normal_from_bits(_bits_at(key, counters))
+
+
+def _normal_from_bits(bits: Array) -> Array:
     lo = np.nextafter(np.float32(-1.0), np.float32(0.0))
-    u = _unit_float(random_bits(key, shape)) * (np.float32(1.0) - lo) + lo
+    u = _unit_float(bits) * (np.float32(1.0) - lo) + lo
     return np.float32(np.sqrt(2.0)) * erfinv(jnp.maximum(lo, u))

@@ -142,6 +142,26 @@ def test_prng_matches_jax_random(shape):
     np.testing.assert_array_equal(batched, jax.vmap(lambda k: jax.random.uniform(k, shape))(keys))
 
 
+@pytest.mark.parametrize("shape", [(1, 1), (7, 3), (5000, 6)])
+def test_normal_columns_is_the_transposed_draw_bit_for_bit(shape):
+    """``prng.normal_columns`` lays the (n, m) stream out as (m, n), same bits."""
+    key = jax.random.key(5)
+    want = jax.jit(lambda k: prng.normal(k, shape))(key)
+    got = jax.jit(lambda k: prng.normal_columns(k, shape))(key)
+    assert got.shape == shape[::-1]
+    np.testing.assert_array_equal(got, want.T)
+    keys = jax.random.split(key, 3)
+    batched = jax.jit(jax.vmap(lambda k: prng.normal_columns(k, shape)))(keys)
+    want_batched = jax.jit(jax.vmap(lambda k: prng.normal(k, shape)))(keys)
+    np.testing.assert_array_equal(batched, jnp.swapaxes(want_batched, 1, 2))
+    with pytest.raises(ValueError, match=r"shape: expected a 2-D shape \(n, m\)"):
+        prng.normal_columns(key, shape + (1,))
+    with jax.enable_x64(True):  # other dtypes defer to jax.random
+        got64 = prng.normal_columns(key, shape, jnp.float64)
+        assert got64.dtype == jnp.float64
+        np.testing.assert_array_equal(got64, jax.random.normal(key, shape, jnp.float64).T)
+
+
 def test_erfinv_inverts_erf():
     x = np.concatenate([np.linspace(-0.999999, 0.999999, 20001), 1 - 2.0 ** -np.arange(1, 24)])
     y = np.asarray(prng.erfinv(jnp.asarray(x, jnp.float32)), np.float64)
@@ -307,4 +327,32 @@ def test_sample_motion_equals_propagate():
         pos, quats, action, noise, std
     )
     np.testing.assert_allclose(new_pos, ref_pos, atol=1e-7)
+    np.testing.assert_allclose(new_q, ref_q, atol=5e-7)
+
+
+@pytest.mark.parametrize("vmapped", [False, True])
+def test_sample_motion_with_jitter_equals_a_float64_reference(vmapped):
+    """With the owed jitter (``extra_cov``) the increment is ``action + L z`` (L the
+    Cholesky factor of diag(std^2) + extra_cov, z = ``prng.normal(key, (N, 6))``),
+    applied as ``b + d[:3]``, ``exp(d[3:]) R``; both noise layouts, against float64."""
+    rng = np.random.default_rng(3)
+    n = 257
+    pos = rng.normal(size=(n, 3)) * 0.01
+    quats = np.asarray(jax.vmap(so3.quat_from_axis_angle)(jnp.asarray(rng.normal(size=(n, 3)))))
+    action = rng.normal(size=6) * 0.01
+    std = np.array([1e-4] * 3 + [1e-3] * 3)
+    a = rng.normal(size=(6, 6)) * np.array([1e-4] * 3 + [1e-3] * 3)
+    extra = a @ a.T
+    key = jax.random.key(4)
+    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+    new_pos, new_q = jax.jit(lambda *args: motion.sample_motion(*args, vmapped=vmapped))(
+        key, f32(pos), f32(quats), f32(action), f32(std), f32(extra)
+    )
+    z = np.asarray(prng.normal(key, (n, 6)), np.float64)
+    delta = action + z @ np.linalg.cholesky(np.diag(std**2) + extra).T
+    with jax.enable_x64(True):
+        dq = jax.vmap(so3.quat_from_axis_angle)(jnp.asarray(delta[:, 3:]))
+        ref_q = np.asarray(jax.vmap(so3.quat_multiply)(dq, jnp.asarray(quats, np.float64)))
+    ref_q = ref_q / np.linalg.norm(ref_q, axis=1, keepdims=True)
+    np.testing.assert_allclose(new_pos, pos + delta[:, :3], atol=1e-7)
     np.testing.assert_allclose(new_q, ref_q, atol=5e-7)
