@@ -344,10 +344,8 @@ def test_sample_motion_with_jitter_equals_a_float64_reference(vmapped):
     a = rng.normal(size=(6, 6)) * np.array([1e-4] * 3 + [1e-3] * 3)
     extra = a @ a.T
     key = jax.random.key(4)
-    f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
-    new_pos, new_q = jax.jit(lambda *args: motion.sample_motion(*args, vmapped=vmapped))(
-        key, f32(pos), f32(quats), f32(action), f32(std), f32(extra)
-    )
+    args = [jnp.asarray(x, jnp.float32) for x in (pos, quats, action, std, extra)]
+    new_pos, new_q = jax.jit(lambda *a: motion.sample_motion(*a, vmapped=vmapped))(key, *args)
     z = np.asarray(prng.normal(key, (n, 6)), np.float64)
     delta = action + z @ np.linalg.cholesky(np.diag(std**2) + extra).T
     with jax.enable_x64(True):
