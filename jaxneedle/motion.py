@@ -176,7 +176,8 @@ def sample_motion(
     # noise scale^T as broadcast multiply-adds (XLA:CPU's dot for a (N, 6) x (6, 6)
     # product was slower), all six terms though scale is triangular: without the zero
     # terms the increments got cheap enough for XLA to fuse the hash into each of their
-    # consumers (one sequence: 1.63 against 0.55 ms per frame; benchmarks/README.md).
+    # consumers (one sequence: 1.63 ms per frame against 0.68 for the previous code;
+    # benchmarks/README.md).
     if vmapped:
         noise = prng.normal(key, (n, 6), positions.dtype)
         scale_t = scale.T
