@@ -181,15 +181,16 @@ def sample_motion(
     if vmapped:
         noise = prng.normal(key, (n, 6), positions.dtype)
         scale_t = scale.T
-        rows = action + sum(noise[:, j, None] * scale_t[j] for j in range(6))
-        delta = [rows[:, k] for k in range(6)]
+        delta = action + sum(noise[:, j, None] * scale_t[j] for j in range(6))
+        moved = perturb_left(positions, quats, delta)
     else:
         noise = prng.normal_columns(key, (n, 6), positions.dtype)  # (6, N)
-        delta = [action[k] + sum(noise[j] * scale[k, j] for j in range(6)) for k in range(6)]
+        rows = [action[k] + sum(noise[j] * scale[k, j] for j in range(6)) for k in range(6)]
+        moved = _perturb_left_rows(positions, quats, rows)
     # The moved particles behind an optimisation barrier: without it XLA re-fuses the
     # draws and the quaternion product into each of their many consumers (likelihood,
     # estimate, resampling gather).
-    return lax.optimization_barrier(_perturb_left_rows(positions, quats, delta))
+    return lax.optimization_barrier(moved)
 
 
 def default_motion_std(pos_m: float = 1e-4, rot_rad: float = 1e-3, dtype=jnp.float32) -> Array:
