@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxneedle import contract, initialise, motion, sharding, xla_options
+from jaxneedle import contract, initialise, motion, sharding
 from jaxneedle import filter as pf
 from jaxneedle.contract import Sequence, TrackResult
 from jaxneedle.motion import default_motion_std
@@ -375,7 +375,7 @@ def _transport_back(prior: pf.Prior, actions: np.ndarray, upto: int) -> pf.Prior
     return prior._replace(means=means, chol=chol)
 
 
-_prior_from_frames_jit = xla_options.jit(initialise.prior_from_frames)
+_prior_from_frames_jit = jax.jit(initialise.prior_from_frames)
 
 #: Frames used to sharpen the automatic initialisation (see initialise.prior_from_frames).
 DEFAULT_INIT_WINDOW = 10
@@ -421,7 +421,7 @@ def _run_chunk_impl(state, frames, mask, scene, params, config):
     return pf.run(state, frames, scene, params, config, mask)
 
 
-_run_chunk = xla_options.jit(_run_chunk_impl, static_argnames=("config",))
+_run_chunk = jax.jit(_run_chunk_impl, static_argnames=("config",))
 
 
 def _pad_frames(frames: Frame, total: int) -> tuple[Frame, jnp.ndarray]:
@@ -633,7 +633,7 @@ def _run_batch_impl(states, frames, masks, scenes, params, config):
     return pf.run_batch(states, frames, scenes, params, config, masks)
 
 
-_run_batch = xla_options.jit(_run_batch_impl, static_argnames=("config",))
+_run_batch = jax.jit(_run_batch_impl, static_argnames=("config",))
 
 
 def _run_batch_sharded_impl(states, frames, masks, scenes, params, config, mesh):
@@ -644,7 +644,7 @@ def _run_batch_sharded_impl(states, frames, masks, scenes, params, config, mesh)
 
 
 # One executable per (config, mesh): every device runs the scan on its own slice.
-_run_batch_sharded = xla_options.jit(_run_batch_sharded_impl, static_argnames=("config", "mesh"))
+_run_batch_sharded = jax.jit(_run_batch_sharded_impl, static_argnames=("config", "mesh"))
 
 
 def _compiled_batch(states, frames, masks, scenes, opts: Options, devices: list):
@@ -804,7 +804,7 @@ def _step_impl(state, frame, scene, params, config):
     return pf.step(state, frame, scene, params, config)
 
 
-_step = xla_options.jit(_step_impl, static_argnames=("config",))
+_step = jax.jit(_step_impl, static_argnames=("config",))
 
 # Where the fields of ``StepInfo`` sit in the online step's packed result.
 _PACKED_INFO = (
@@ -854,7 +854,7 @@ def _online_step_impl(state, frame, scene, params, config):
 
 # The Tracker owns its state, so the old particle buffers are donated to the new ones
 # (``Tracker.state`` hands out copies).
-_online_step = xla_options.jit(_online_step_impl, static_argnames=("config",), donate_argnums=(0,))
+_online_step = jax.jit(_online_step_impl, static_argnames=("config",), donate_argnums=(0,))
 
 
 class Tracker:

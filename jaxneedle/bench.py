@@ -39,7 +39,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxneedle import api, contract, metrics, motion, prng, resampling, xla_options
+from jaxneedle import api, contract, metrics, motion, prng, resampling
 from jaxneedle import estimate as estimate_lib
 from jaxneedle import filter as pf
 from jaxneedle.observations import presets as presets_lib
@@ -83,8 +83,6 @@ def environment() -> dict:
         ),
         "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
-        # What jaxneedle passes to XLA with every program (``xla_options``).
-        "compiler_options": xla_options.compiler_options(),
     }
 
 
@@ -131,14 +129,14 @@ def _run_chunk(state, frames, mask, scene, params, config):
     return pf.run(state, frames, scene, params, config, mask)
 
 
-_run_chunk_jit = xla_options.jit(_run_chunk, static_argnames=("config",))
+_run_chunk_jit = jax.jit(_run_chunk, static_argnames=("config",))
 
 
 def _run_batch(states, frames, masks, scenes, params, config):
     return pf.run_batch(states, frames, scenes, params, config, masks)
 
 
-_run_batch_jit = xla_options.jit(_run_batch, static_argnames=("config",))
+_run_batch_jit = jax.jit(_run_batch, static_argnames=("config",))
 
 
 def _peak_bytes(compiled) -> int | None:
@@ -451,12 +449,12 @@ def bench_breakdown(num_particles: int = 5000, model: str = "2pt+em", repeats: i
     frame = api.frame_at(frames, 4)
     # A tracking cloud: the prior run through frames 0-3, then frame 4 is timed.
     head = jax.tree_util.tree_map(lambda a: a[:4], frames)
-    state, _ = xla_options.jit(lambda st, fr: pf.run(st, fr, scene, params, cfg))(
+    state, _ = jax.jit(lambda st, fr: pf.run(st, fr, scene, params, cfg))(
         _initial_state(seq, opts), head
     )
     key = jax.random.key(1)
     n = num_particles
-    lw = xla_options.jit(
+    lw = jax.jit(
         lambda s: pf.particle_log_likelihoods(
             s.position, s.quat, frame, scene, params.obs, cfg.model
         )[0]
@@ -498,7 +496,7 @@ def bench_breakdown(num_particles: int = 5000, model: str = "2pt+em", repeats: i
     ]
     rows = []
     for name, fn in stages:
-        f = xla_options.jit(fn)
+        f = jax.jit(fn)
         times = _timed(f, key, state, repeats=repeats, warmup=2)
         rows.append({"stage": name, "ms": _median(times) * 1e3, "ms_min": min(times) * 1e3})
     step_ms = rows[-1]["ms"]
@@ -687,8 +685,7 @@ def section_header(section: str, result: dict, command: str) -> str:
             f"device: {', '.join(env.get('devices', []))} ({env.get('device_kind')}); "
             f"JAX {env.get('jax_version')}, jaxlib {env.get('jaxlib_version')}; "
             f"{env.get('cpu_count')} CPUs ({env.get('usable_cpus')} usable), "
-            f"load {env.get('load_average')}; "
-            f"compiler options {env.get('compiler_options')}",
+            f"load {env.get('load_average')}",
             "" if not extra else "; ".join(f"{k} = {_fmt_extra(v)}" for k, v in extra.items()),
         ]
     )

@@ -43,7 +43,7 @@ import numpy as np
 import optax
 from jax import Array
 
-from jaxneedle import api, xla_options
+from jaxneedle import api
 from jaxneedle import filter as pf
 from jaxneedle.types import Frame, Scene
 
@@ -126,10 +126,10 @@ def _loss(theta, key, data, config, burn_in):
 
 
 #: Compiled once per (config, shapes): repeated calls on same-size data reuse it.
-_loss_and_grad = xla_options.jit(jax.value_and_grad(_loss), static_argnames=("config", "burn_in"))
+_loss_and_grad = jax.jit(jax.value_and_grad(_loss), static_argnames=("config", "burn_in"))
 
 
-@functools.partial(xla_options.jit, static_argnames="optimizer")
+@functools.partial(jax.jit, static_argnames="optimizer")
 def _apply(theta, grads, opt_state, optimizer):
     grads = jax.tree_util.tree_map(lambda g: jnp.where(jnp.isfinite(g), g, 0.0), grads)
     updates, opt_state = optimizer.update(grads, opt_state, theta)

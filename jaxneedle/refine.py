@@ -35,7 +35,7 @@ import numpy as np
 import optax
 from jax import Array, lax
 
-from jaxneedle import api, xla_options
+from jaxneedle import api
 from jaxneedle.chunked import vmap_in_chunks
 from jaxneedle.contract import TrackResult
 from jaxneedle.geometry import so3
@@ -387,7 +387,7 @@ def _refine_track_impl(
     return vmap_in_chunks(one, jnp.arange(t_len), 256)
 
 
-_refine_track_jit = xla_options.jit(
+_refine_track_jit = jax.jit(
     _refine_track_impl,
     static_argnames=("window", "centred", "steps", "model", "optimizer", "learning_rate"),
 )

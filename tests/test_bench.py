@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import jaxneedle as jn
-from jaxneedle import api, bench, estimate, metrics, motion, prng, resampling, xla_options
+from jaxneedle import api, bench, estimate, metrics, motion, prng, resampling
 from jaxneedle import filter as pf
 from jaxneedle.geometry import fastmath, so3
 
@@ -38,7 +38,6 @@ def test_suite_quick_smoke(tmp_path):
     assert [r["num_frames"] for r in rec["rows"]] == [20, 45]
     assert all(r["ms_per_frame"] > 0 for r in rec["rows"])
     assert rec["environment"]["jax_version"] == jax.__version__
-    assert rec["environment"]["compiler_options"] == xla_options.compiler_options()
     assert (tmp_path / "summary.md").exists()
     assert "recompiles for new lengths" in summary["headline"]
     with pytest.raises(ValueError, match="sections"):
