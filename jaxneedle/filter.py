@@ -722,8 +722,11 @@ def _update(
 ) -> _Updated:
     """sampleMotion, probObsModel, normalizeWeights and the track-loss test.
 
-    ``batched`` (static): the caller vmaps this over sequences; it picks the motion
-    noise's faster layout (``motion.sample_motion``'s ``vmapped``), nothing else.
+    ``batched`` (static): the caller vmaps this over sequences.  It picks the motion
+    noise's faster layout (``motion.sample_motion``'s ``vmapped``) and leaves the
+    tempered update of an inconsistent frame (``_apply_temper``) to the caller, which
+    runs it only on frames where some sequence needs it (``step_batch``): under ``vmap``
+    the cond here would be a select, computed on every frame.
     """
     state = _complete(state)
     key, k_motion, k_resample = jax.random.split(state.key, 3)
@@ -767,27 +770,14 @@ def _update(
         feats,
     )
     ess_full = resampling.ess(lw)
-    ess = ess_full
-    if config.inconsistent_ess_floor > 0.0:
-        temper = inconsistent & ~collapse
-
-        def tempered():  # the exponent is a constant to gradients
-            min_ess = config.inconsistent_ess_floor * resampling.ess(lw_prev)
-            beta = resampling.tempering_exponent(*lax.stop_gradient((lw_prev, ll, min_ess)), temper)
-            lw_t = resampling.normalize(lw_prev + beta * ll)[0]
-            return lw_t, resampling.ess(lw_t)
-
-        # A cond, so a consistent frame (every clean one) does none of this work; under
-        # vmap it is a select, and ``temper`` keeps the bisection to the members needing it.
-        lw, ess = lax.cond(temper, tempered, lambda: (lw, ess_full))
-    return _Updated(
+    u = _Updated(
         positions=positions,
         quats=quats,
         log_weight=lw,
         joint_log_weight=joint,
         prev_log_weight=lw_prev,
         log_likelihood=ll,
-        ess=ess,
+        ess=ess_full,
         ess_full=ess_full,
         log_evidence=jnp.where(collapse, 0.0, log_z),
         collapse=collapse,
@@ -802,6 +792,33 @@ def _update(
         key=key,
         k_resample=k_resample,
     )
+    if _tempers(config) and not batched:
+        # A cond, so a consistent frame (every clean one) does none of this work.
+        u = lax.cond(_needs_temper(u), lambda u_: _apply_temper(u_, config), lambda u_: u_, u)
+    return u
+
+
+def _tempers(config: FilterConfig) -> bool:
+    """Whether the step includes the tempered update of inconsistent frames."""
+    return config.inconsistent_ess_floor > 0.0
+
+
+def _needs_temper(u: _Updated) -> Array:
+    """A frame flagged inconsistent whose weights did not collapse."""
+    return u.inconsistent & ~u.collapse
+
+
+def _apply_temper(u: _Updated, config: FilterConfig) -> _Updated:
+    """The tempered update of a frame flagged inconsistent: ``lw_prev + beta ll`` with
+    the largest beta that keeps ``inconsistent_ess_floor`` of the prediction's ESS
+    (``resampling.tempering_exponent``; the exponent is a constant to gradients)."""
+    lw_prev, ll = u.prev_log_weight, u.log_likelihood
+    min_ess = config.inconsistent_ess_floor * resampling.ess(lw_prev)
+    beta = resampling.tempering_exponent(
+        *lax.stop_gradient((lw_prev, ll, min_ess)), _needs_temper(u)
+    )
+    lw_t = resampling.normalize(lw_prev + beta * ll)[0]
+    return u._replace(log_weight=lw_t, ess=resampling.ess(lw_t))
 
 
 def _resampled_log_weights(log_weight: Array, idx: Array, config: FilterConfig) -> Array:
@@ -1154,6 +1171,18 @@ def step_batch(
         states, frames, scenes
     )
     real = jnp.ones(u.num_obs.shape, bool) if mask is None else jnp.asarray(mask, bool)
+    if _tempers(config):
+        # Under vmap a cond is a select: tempered on every frame, its eleven reductions
+        # over the particles were 3-5 % of a batched step on clean frames (B = 64 x
+        # N = 1024, in-process A/B; benchmarks/README.md).
+        u = _apply_where_needed(
+            lambda a, f, c: _apply_temper(a, config),
+            jax.vmap(_needs_temper)(u) & real,
+            u,
+            frames,
+            scenes,
+            u.num_obs.shape[0],
+        )
     if _anneals(config):
         need_anneal = jax.vmap(lambda v: _needs_anneal(v, config))(u) & real
         b = need_anneal.shape[0]

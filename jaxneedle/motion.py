@@ -166,7 +166,8 @@ def sample_motion(
     reads every component for every particle, and strided reads of an (N, 6) array kept
     XLA:CPU from vectorising its loops.  Under ``vmap`` the same rows made XLA fuse the
     hash into the update's loops instead of reading the drawn noise (a slower batched
-    step), so there the noise stays an (N, 6) array, read column by column.
+    step), so there the noise stays an (N, 6) array, read column by column (drawn as
+    six rows, materialised, and transposed once).
     """
     n = positions.shape[0]
     if extra_cov is None:
@@ -179,7 +180,12 @@ def sample_motion(
     # consumers (one sequence: 1.63 ms per frame against 0.68 for the previous code;
     # benchmarks/README.md).
     if vmapped:
-        noise = prng.normal(key, (n, 6), positions.dtype)
+        # The same (N, 6) numbers, hashed in the (6, N) layout and materialised before
+        # the transpose: drawn as (N, 6) under vmap, the hash's loop ran along the
+        # six-wide minor axis and vectorised poorly (B = 64 x N = 1024: 1.44 against
+        # 1.08 ms of thread time per frame for the draw; benchmarks/README.md).  Without
+        # the barrier XLA fused the draw back into the (N, 6) layout.
+        noise = lax.optimization_barrier(prng.normal_columns(key, (n, 6), positions.dtype)).T
         scale_t = scale.T
         delta = action + sum(noise[:, j, None] * scale_t[j] for j in range(6))
         moved = perturb_left(positions, quats, delta)

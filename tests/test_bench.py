@@ -354,3 +354,26 @@ def test_sample_motion_with_jitter_equals_a_float64_reference(vmapped):
     ref_q = ref_q / np.linalg.norm(ref_q, axis=1, keepdims=True)
     np.testing.assert_allclose(new_pos, pos + delta[:, :3], atol=1e-7)
     np.testing.assert_allclose(new_q, ref_q, atol=5e-7)
+
+
+def test_sample_motion_under_vmap_draws_each_sequence_its_own_stream():
+    """``vmapped=True`` under ``jax.vmap`` over sequences (the batched step's call):
+    sequence b moves by ``prng.normal(key_b, (N, 6))`` exactly as one sequence does,
+    however the draw is laid out inside (rows, materialised, then transposed)."""
+    rng = np.random.default_rng(5)
+    b, n = 3, 130
+    pos = jnp.asarray(rng.normal(size=(b, n, 3)) * 0.01, jnp.float32)
+    quats = jax.vmap(jax.vmap(so3.quat_from_axis_angle))(
+        jnp.asarray(rng.normal(size=(b, n, 3)), jnp.float32)
+    )
+    action = jnp.asarray(rng.normal(size=(b, 6)) * 0.01, jnp.float32)
+    std = jnp.asarray([1e-4] * 3 + [1e-3] * 3, jnp.float32)
+    keys = jax.random.split(jax.random.key(6), b)
+    batched = jax.jit(
+        jax.vmap(lambda k, p, q, a: motion.sample_motion(k, p, q, a, std, vmapped=True))
+    )(keys, pos, quats, action)
+    for i in range(b):
+        z = prng.normal(keys[i], (n, 6))
+        want = motion.perturb_left(pos[i], quats[i], action[i] + z * std)
+        np.testing.assert_allclose(batched[0][i], want[0], atol=1e-8)
+        np.testing.assert_allclose(batched[1][i], want[1], atol=1e-7)

@@ -126,3 +126,36 @@ def test_one_wrong_detection_no_longer_derails_a_gaussian_track(monkeypatch):
     assert deg_temp < max(2.0, 1.5 * deg_clean), (mm_temp, deg_temp, deg_clean)
     assert mm_temp < max(0.6, 1.5 * mm_clean), (mm_temp, mm_clean)
     assert np.all(np.isfinite(r_temp.pose)) and np.all(np.isfinite(r_temp.pose_cov))
+
+
+def test_run_batch_tempers_the_inconsistent_sequence_as_run_does():
+    """``step_batch`` tempers outside the vmapped update, only on frames where some
+    sequence needs it (``filter._apply_where_needed``): the values of ``vmap(run)``,
+    where the update's ``cond`` is a select computed on every frame.  A batch of a
+    sequence with one wrong detection (frame 5, flagged and tempered) and a clean one."""
+    from conftest import batch_inputs
+
+    clean = simulate("paper", motion="moving", num_frames=12, sigma_px=1.0, seed=1).sequence
+    body = clean.body.copy()
+    body[5, 0, 0] += 100.0
+    seqs = [clean._replace(body=body), clean]
+    opts = api.make_options(2, "2pt+em", 256)
+    assert opts.config.inconsistent_ess_floor > 0.0
+    states, frames, scenes = batch_inputs(seqs, opts)
+    cfg, params = opts.config, opts.params
+    got_state, got = jax.jit(lambda s, f, sc: pf.run_batch(s, f, sc, params, cfg))(
+        states, frames, scenes
+    )
+    want_state, want = jax.jit(jax.vmap(lambda s, f, sc: pf.run(s, f, sc, params, cfg)))(
+        states, frames, scenes
+    )
+    flagged = (np.asarray(got.status) & pf.STATUS_INCONSISTENT) != 0
+    assert flagged[0, 5] and not flagged[1].any()
+    np.testing.assert_array_equal(np.asarray(got.status), np.asarray(want.status))
+    # The tempered frame keeps far more effective particles than the full update would.
+    assert float(got.ess[0, 5]) >= 0.5 * cfg.inconsistent_ess_floor * float(got.ess[1, 5])
+    np.testing.assert_allclose(np.asarray(got.ess), np.asarray(want.ess), rtol=1e-4)
+    np.testing.assert_allclose(np.asarray(got.pose), np.asarray(want.pose), atol=1e-5)
+    np.testing.assert_allclose(
+        np.asarray(got_state.position), np.asarray(want_state.position), atol=1e-6
+    )
