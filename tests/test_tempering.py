@@ -152,8 +152,10 @@ def test_run_batch_tempers_the_inconsistent_sequence_as_run_does():
     flagged = (np.asarray(got.status) & pf.STATUS_INCONSISTENT) != 0
     assert flagged[0, 5] and not flagged[1].any()
     np.testing.assert_array_equal(np.asarray(got.status), np.asarray(want.status))
-    # The tempered frame keeps far more effective particles than the full update would.
-    assert float(got.ess[0, 5]) >= 0.5 * cfg.inconsistent_ess_floor * float(got.ess[1, 5])
+    # Tempered: frame 4 resampled, so the prediction's ESS is N, and the tempered update
+    # keeps at least the floor's share of it (to the bisection's resolution).
+    assert bool(got.resampled[0, 4])
+    assert float(got.ess[0, 5]) >= 0.99 * cfg.inconsistent_ess_floor * cfg.num_particles
     np.testing.assert_allclose(np.asarray(got.ess), np.asarray(want.ess), rtol=1e-4)
     np.testing.assert_allclose(np.asarray(got.pose), np.asarray(want.pose), atol=1e-5)
     np.testing.assert_allclose(
