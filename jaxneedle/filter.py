@@ -794,7 +794,7 @@ def _update(
     )
     if _tempers(config) and not batched:
         # A cond, so a consistent frame (every clean one) does none of this work.
-        u = lax.cond(_needs_temper(u), lambda u_: _apply_temper(u_, config), lambda u_: u_, u)
+        u = lax.cond(_needs_temper(u), lambda u_: _apply_temper(u_, config), _identity, u)
     return u
 
 
@@ -1054,14 +1054,14 @@ def step(
         u = lax.cond(
             _needs_anneal(u, config),
             lambda u_: _apply_anneal(u_, frame, scene, params, config),
-            lambda u_: u_,
+            _identity,
             u,
         )
     if config.reinit_after > 0:
         u = lax.cond(
             _needs_reseed(u, config),
             lambda u_: _apply_reseed(u_, frame, scene, params, config),
-            lambda u_: u_,
+            _identity,
             u,
         )
     return _finish(u, config)

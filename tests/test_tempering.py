@@ -10,6 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import batch_inputs
 
 import jaxneedle as jn
 from jaxneedle import api, metrics, resampling
@@ -133,8 +134,6 @@ def test_run_batch_tempers_the_inconsistent_sequence_as_run_does():
     sequence needs it (``filter._apply_where_needed``): the values of ``vmap(run)``,
     where the update's ``cond`` is a select computed on every frame.  A batch of a
     sequence with one wrong detection (frame 5, flagged and tempered) and a clean one."""
-    from conftest import batch_inputs
-
     clean = simulate("paper", motion="moving", num_frames=12, sigma_px=1.0, seed=1).sequence
     body = clean.body.copy()
     body[5, 0, 0] += 100.0
