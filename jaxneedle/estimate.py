@@ -104,12 +104,16 @@ def split_modes(quats: Array, weights: Array) -> tuple[Array, Array, Array]:
     w_a, w_b, sums = cluster_sums(in_a)
     mass_a, mass_b = sums[3], sums[7]
 
-    def spread(w, mass, m):
-        ang2 = fastmath.arccos(jnp.clip(dots(m), -1.0, 1.0)) ** 2
+    # Each particle's squared angle to its own cluster's centre: one arccos per particle
+    # (a particle's weight is 0 in the other cluster's sum, where its angle to the other
+    # centre used to be computed too: the same sums, 3 % of a batched frame).
+    ang2 = fastmath.arccos(jnp.clip(jnp.where(in_a, dots(m_a), dots(m_b)), -1.0, 1.0)) ** 2
+
+    def spread(w, mass):
         return jnp.sqrt(jnp.sum(w * ang2) / jnp.maximum(mass, 1e-30))
 
     sep = jnp.arccos(jnp.clip(m_a @ m_b, -1.0, 1.0))
-    spread_max = jnp.maximum(spread(w_a, mass_a, m_a), spread(w_b, mass_b, m_b))
+    spread_max = jnp.maximum(spread(w_a, mass_a), spread(w_b, mass_b))
     bimodal = (
         (sep > MIN_MODE_SEPARATION_RAD)
         & (sep > SEPARATION_IN_SPREADS * spread_max)

@@ -185,6 +185,61 @@ def test_a_cloud_of_identical_particles_is_never_bimodal():
         assert bool(jnp.all(in_dom)) and bool(jnp.all(dom_weight == 1.0))
 
 
+def _split_reference(normals: np.ndarray, w: np.ndarray) -> tuple[bool, float]:
+    """Float64 NumPy statement of ``estimate.split_modes`` (weighted 2-means on the
+    normals from the heaviest particle and the significant one least aligned with it;
+    two modes when the centres are farther apart than 0.02 rad and than 4 times the
+    larger cluster's RMS angle to its own centre): (bimodal, dominant weight)."""
+    m_a = normals[np.argmax(w)]
+    significant = w > 1e-4 * w.max()
+    m_b = normals[np.argmax(np.where(significant, -(normals @ m_a), -np.inf))]
+    for _ in range(estimate_lib.KMEANS_ITERATIONS):
+        in_a = normals @ m_a >= normals @ m_b
+        m_a = (w[in_a] @ normals[in_a]) / np.linalg.norm(w[in_a] @ normals[in_a])
+        m_b = (w[~in_a] @ normals[~in_a]) / np.linalg.norm(w[~in_a] @ normals[~in_a])
+    in_a = normals @ m_a >= normals @ m_b
+    spreads = [
+        np.sqrt(w[m] @ np.arccos(np.clip(normals[m] @ c, -1, 1)) ** 2 / w[m].sum())
+        for m, c in ((in_a, m_a), (~in_a, m_b))
+    ]
+    sep = np.arccos(np.clip(m_a @ m_b, -1, 1))
+    bimodal = sep > estimate_lib.MIN_MODE_SEPARATION_RAD and sep > (
+        estimate_lib.SEPARATION_IN_SPREADS * max(spreads)
+    )
+    mass_a = w[in_a].sum() / w.sum()
+    return bool(bimodal), float(max(mass_a, 1 - mass_a)) if bimodal else 1.0
+
+
+def test_split_modes_matches_a_float64_reference_across_the_separation_threshold():
+    """Two clusters of needle normals (0.7 and 0.3 of the weight, 0.01 rad RMS spread)
+    at separations on both sides of the split's threshold: ``split_modes`` (float32,
+    each particle's angle to its own cluster's centre) decides as the float64 reference
+    does, and finds two modes exactly where the reference does."""
+    rng = np.random.default_rng(3)
+    n_a, n_b = 140, 60
+    z = np.array([0.0, 0.0, 1.0])
+    outcomes = []
+    for sep in np.linspace(0.01, 0.09, 17):
+        centre_b = np.array([np.sin(sep), 0.0, np.cos(sep)])
+        tilt = rng.normal(size=(n_a + n_b, 2)) * 0.01 / np.sqrt(2)  # 0.01 rad RMS angle
+        centres = np.concatenate([np.tile(z, (n_a, 1)), np.tile(centre_b, (n_b, 1))])
+        normals = centres + np.concatenate([tilt, np.zeros((n_a + n_b, 1))], axis=1)
+        normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+        w = np.concatenate([np.full(n_a, 0.7 / n_a), np.full(n_b, 0.3 / n_b)])
+        w *= 1 + 0.01 * rng.random(n_a + n_b)
+        # The quaternion that turns z onto each normal (its third rotation column).
+        axis = np.cross(z, normals)
+        angle = np.arccos(np.clip(normals[:, 2], -1, 1))
+        rotvec = axis / np.linalg.norm(axis, axis=1, keepdims=True) * angle[:, None]
+        quats = jax.vmap(so3.quat_from_axis_angle)(jnp.asarray(rotvec, jnp.float32))
+        want_bimodal, want_weight = _split_reference(normals, w)
+        got = jax.jit(estimate_lib.split_modes)(quats, jnp.asarray(w, jnp.float32))
+        assert bool(got[2]) == want_bimodal, sep
+        assert float(got[1]) == pytest.approx(want_weight, abs=1e-5), sep
+        outcomes.append(want_bimodal)
+    assert any(outcomes) and not all(outcomes)
+
+
 # ----------------------------------------------------------------------------- convergence
 
 
