@@ -219,6 +219,8 @@ def test_split_modes_matches_a_float64_reference_across_the_separation_threshold
     n_a, n_b = 140, 60
     z = np.array([0.0, 0.0, 1.0])
     outcomes = []
+    # Closest to the threshold: separation / (4 x spread) = 0.86 and 1.06 (0.035 and 0.04
+    # here), far from float32 round-off.
     for sep in np.linspace(0.01, 0.09, 17):
         centre_b = np.array([np.sin(sep), 0.0, np.cos(sep)])
         tilt = rng.normal(size=(n_a + n_b, 2)) * 0.01 / np.sqrt(2)  # 0.01 rad RMS angle
