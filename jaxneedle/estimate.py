@@ -100,14 +100,15 @@ def split_modes(quats: Array, weights: Array) -> tuple[Array, Array, Array]:
         # zero vector (90 deg from every normal: a false second mode).
         m_a = jnp.where(sums[3] > 0, _unit(sums[0:3]), m_a)
         m_b = jnp.where(sums[7] > 0, _unit(sums[4:7]), m_b)
-    in_a = dots(m_a) >= dots(m_b)
+    dot_a, dot_b = dots(m_a), dots(m_b)
+    in_a = dot_a >= dot_b
     w_a, w_b, sums = cluster_sums(in_a)
     mass_a, mass_b = sums[3], sums[7]
 
     # Each particle's squared angle to its own cluster's centre: one arccos per particle
     # (a particle's weight is 0 in the other cluster's sum, where its angle to the other
     # centre used to be computed too: the same sums, 3 % of a batched frame).
-    ang2 = fastmath.arccos(jnp.clip(jnp.where(in_a, dots(m_a), dots(m_b)), -1.0, 1.0)) ** 2
+    ang2 = fastmath.arccos(jnp.clip(jnp.where(in_a, dot_a, dot_b), -1.0, 1.0)) ** 2
 
     def spread(w, mass):
         return jnp.sqrt(jnp.sum(w * ang2) / jnp.maximum(mass, 1e-30))

@@ -1171,6 +1171,7 @@ def step_batch(
         states, frames, scenes
     )
     real = jnp.ones(u.num_obs.shape, bool) if mask is None else jnp.asarray(mask, bool)
+    b = real.shape[0]
     if _tempers(config):
         # Under vmap a cond is a select: tempered on every frame, its eleven reductions
         # over the particles were 3-5 % of a batched step on clean frames (B = 64 x
@@ -1181,11 +1182,10 @@ def step_batch(
             u,
             frames,
             scenes,
-            u.num_obs.shape[0],
+            b,
         )
     if _anneals(config):
         need_anneal = jax.vmap(lambda v: _needs_anneal(v, config))(u) & real
-        b = need_anneal.shape[0]
         u = _apply_where_needed(
             lambda a, f, c: _apply_anneal(a, f, c, params, config, batched=True),
             need_anneal,
