@@ -226,6 +226,8 @@ _OBS_PARAM_RULES: dict[str, tuple[tuple, str, float, float]] = {
     "outlier_prob": ((), "[0, 1)", 0.0, 1.0),
     "nccs_gain": ((), "[0, inf)", 0.0, math.inf),
     "nccs_width_px": ((), f"(0, {nccs.MAX_WIDTH_PX:.3g}]", 0.0, nccs.MAX_WIDTH_PX),
+    "ep_dof": ((), "(0, inf]", 0.0, math.inf),  # inf: the Gaussian
+    "ep_cov_scale": ((), "(0, inf)", 0.0, math.inf),
 }
 
 
@@ -263,10 +265,14 @@ def check_obs_params(obs_params, num_cameras: int, *, values: bool = True) -> Ob
         if not values:
             continue
         closed_low, closed_high = text[0] == "[", text[-1] == "]"
-        ok = np.isfinite(value) & (value >= low if closed_low else value > low)
+        allows_inf = closed_high and high == math.inf  # "(0, inf]": inf is a valid value
+        ok = (np.isfinite(value) | (allows_inf & (value == math.inf))) & (
+            value >= low if closed_low else value > low
+        )
         ok &= value <= high if closed_high else value < high
         if not np.all(ok):
-            raise ValueError(f"{field}: expected finite values in {text}, got {value.tolist()}")
+            kind = "values" if allows_inf else "finite values"
+            raise ValueError(f"{field}: expected {kind} in {text}, got {value.tolist()}")
         out[name] = jnp.asarray(value, DTYPE)
     return ObsParams(**out) if values else obs_params
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from jaxneedle.geometry import ellipse_fit
 from jaxneedle.observations import default_obs_params, ep
@@ -90,6 +91,88 @@ def test_whitened_fit_error_is_chi_squared_with_five_dof(x64):
     cov_short = ep.fit_covariance(jnp.asarray(short), jnp.ones(5, bool), 1.0, jnp.zeros(5))
     cov_long = ep.fit_covariance(jnp.asarray(truth), jnp.ones(5, bool), 1.0, jnp.zeros(5))
     assert float(cov_short[2, 2]) > 10.0 * float(cov_long[2, 2])
+
+
+@pytest.mark.parametrize(
+    "dof, cov_scale",
+    [
+        (3.0, 2.0),
+        (0.7, 1.0),
+        (30.0, 0.5),
+        (1999.0, 1.3),
+        (2001.0, 1.3),
+        (1e7, 1.0),
+        (np.inf, 1.0),
+        (np.inf, 2.0),
+    ],
+)
+def test_ep_term_is_the_log_density_of_a_multivariate_t(x64, dof, cov_scale):
+    """``ep_log_likelihood`` per camera is SciPy's multivariate t log density (Gaussian
+    for ``dof = inf``) of the fitted minus the particle's ellipse, with scale matrix
+    ``cov_scale * S`` (``S`` from the features' whitening), on both sides of the
+    normaliser's switch to its series (``dof / 2`` = 1000)."""
+    import scipy.stats
+
+    import jaxneedle as jn
+    from jaxneedle.geometry import conic, so3
+    from jaxneedle.observations.view import conic_entries, needle_view
+
+    seq = jn.simulate(scene="paper", motion="static", num_frames=1, sigma_px=1.0, seed=3).sequence
+    scene = jn.scene_from_sequence(seq, dtype=jnp.float64)
+    frame = jn.frame_at(jn.frames_from_sequence(seq, dtype=jnp.float64), 0)
+    params = default_obs_params(
+        seq.num_cameras, 1.0, ep_dof=dof, ep_cov_scale=cov_scale, dtype=jnp.float64
+    )
+    feats = jax.jit(ep.prepare_ep)(frame, params)
+    assert bool(jnp.all(feats.ok))
+
+    @jax.jit
+    def term_and_ellipses(pose, feats, params):
+        view = needle_view(pose[:3], so3.exp(pose[3:]), scene)
+        ellipses = [
+            conic.ellipse_from_entries(
+                conic.pixel_conic_entries(conic_entries(view, c), scene.intrinsics[c])
+            )
+            for c in range(seq.num_cameras)
+        ]
+        predicted = jnp.stack([jnp.stack(e[0]) for e in ellipses])
+        is_ell = jnp.stack([e[1] for e in ellipses])
+        return ep.ep_log_likelihood(view, feats, scene, params), predicted, is_ell
+
+    rng = np.random.default_rng(4)
+    for k in range(3):  # the true pose and two others
+        step = (k > 0) * rng.normal(0, 1, 6) * np.r_[[5e-4] * 3, [0.05] * 3]
+        got, predicted, is_ell = term_and_ellipses(
+            jnp.asarray(seq.gt_pose[0] + step), feats, params
+        )
+        assert bool(jnp.all(is_ell))
+        want = 0.0
+        for c in range(seq.num_cameras):
+            res = np.asarray(feats.params[c]) - np.asarray(predicted[c])
+            res[4] = float(ep.wrap_half_pi(res[4]))
+            w = np.asarray(feats.whitening[c])
+            shape = cov_scale * np.linalg.inv(w.T @ w)
+            if np.isinf(dof):
+                want += scipy.stats.multivariate_normal.logpdf(res, cov=shape)
+            else:
+                want += scipy.stats.multivariate_t.logpdf(res, shape=shape, df=dof)
+        np.testing.assert_allclose(float(got), want, rtol=1e-9, atol=1e-8)
+
+
+def test_ep_t_normaliser_is_continuous_at_its_series_switch(x64):
+    """The normaliser's series (``dof / 2`` >= 1000) meets ``lgamma``'s value (float64
+    ``math.lgamma``, itself good to about 1e-9 here: its two terms of 1e4-1e7 cancel),
+    and is the Gaussian's at ``dof = inf``."""
+    import math
+
+    def reference(dof, c):
+        return math.lgamma((dof + 5) / 2) - math.lgamma(dof / 2) - 2.5 * math.log(dof * math.pi * c)
+
+    for dof in (1999.999, 2000.0, 2000.001, 5e4, 3e6):
+        got = float(ep.student_t_log_norm(jnp.asarray(dof), jnp.asarray(1.7)))
+        assert abs(got - reference(dof, 1.7)) < 5e-9, (dof, got - reference(dof, 1.7))
+    got = float(ep.student_t_log_norm(jnp.asarray(np.inf), jnp.asarray(1.7)))
+    assert math.isclose(got, -2.5 * math.log(2 * math.pi * 1.7), rel_tol=1e-14)
 
 
 def test_ep_features_stay_finite_for_a_wild_fit_on_clean_data():

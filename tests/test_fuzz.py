@@ -408,6 +408,11 @@ def test_bad_track_options_raise_before_tracing(kwargs, name):
         ("nccs_gain", lambda c: -1.0, r"expected finite values in \[0, inf\)"),
         ("nccs_width_px", lambda c: 3.0, r"expected finite values in \(0, 1\.67\]"),
         ("nccs_width_px", lambda c: [1.5, 1.5], r"expected shape \(\)"),
+        ("ep_dof", lambda c: 0.0, r"expected values in \(0, inf\]"),
+        ("ep_dof", lambda c: np.nan, r"expected values in \(0, inf\]"),
+        ("ep_dof", lambda c: -np.inf, r"expected values in \(0, inf\]"),
+        ("ep_cov_scale", lambda c: np.inf, r"expected finite values in \(0, inf\)"),
+        ("ep_cov_scale", lambda c: [2.0], r"expected shape \(\)"),
     ],
 )
 def test_bad_obs_params_raise_before_tracing(name, value, fragment):
@@ -435,6 +440,15 @@ def test_obs_params_in_float64_track_like_the_defaults():
     a = api.track(seq, num_particles=16, obs_params=given)
     b = api.track(seq, num_particles=16)
     np.testing.assert_array_equal(a.pose, b.pose)
+
+
+def test_an_infinite_ep_dof_is_accepted():
+    """``ep_dof = inf`` (the Gaussian EP residual) is a valid value, checked as such."""
+    from jaxneedle.observations import default_obs_params
+
+    params = default_obs_params(2)._replace(ep_dof=np.inf)
+    checked = api.check_obs_params(params, 2)
+    assert float(checked.ep_dof) == np.inf and checked.ep_dof.dtype == api.DTYPE
 
 
 def test_bad_sequence_argument_to_track():

@@ -270,7 +270,7 @@ def test_reference_of_the_ep_models_is_their_zero_residual_peak(model):
     at_truth = ll(seq.gt_pose)
     np.testing.assert_allclose(at_truth, ref, atol=0.05)
     # The peak is what the density's terms add up to (float64): -log(2 pi sigma^2) per
-    # valid point, -0.5 log det(2 pi S) per weighed fit.
+    # valid point, the Student t's log normaliser (with -0.5 log det S) per weighed fit.
     sigma = np.asarray(obs.sigma_px, np.float64)
     points = seq.tail_valid * 1.0 + (seq.tip_valid if m.tip else 0.0)
     expected = -np.sum(points * np.log(2 * np.pi * sigma**2), axis=1) + np.sum(

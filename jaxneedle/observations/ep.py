@@ -15,6 +15,20 @@ the median and by 35-40 px at the 90th percentile.  A fixed ``ep_std`` of a few 
 makes the filter trust a wild fit and jump to whichever circle pose it favours; with
 ``S`` the same fit counts for what it is worth.  ``ep_std`` is the floor (model error
 beyond pixel noise).
+
+The residual's density is a Student t with ``ep_dof`` degrees of freedom and scale
+matrix ``ep_cov_scale * S`` (``ep_dof = inf``: the Gaussian ``N(0, ep_cov_scale * S)``).
+``S`` is linearised at the noisy points, and the fitted parameters' errors are
+heavy-tailed: at the true pose of the paper scene (sigma 0.5-1.5 px, 1916 weighed
+camera-frames) 4-11 % of the squared whitened residuals lie beyond the chi-square(5)
+99 % point, and a maximum-likelihood fit of a t to them gives 1.7-2.3 degrees of
+freedom.  Under the Gaussian one such fit drags the cloud, and the filter's covariance
+was overconfident (NEES up to 40 and 16 for ``1pt+ep`` / ``2pt+ep`` in Table I, ideal 6).
+The defaults (``default_obs_params``: 3 degrees of freedom, scale 8) were chosen on the
+filter's NEES and errors on seeds that Table I does not use (README, Accuracy).  The
+scale is above 1 although the squared residuals' median is below the chi-square's: the
+fitted ellipse of short arcs is also biased the same way from frame to frame, and a
+filter that trusts each fit at ``S`` averages that bias into a confident wrong pose.
 """
 
 from __future__ import annotations
@@ -24,6 +38,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 from jax import Array
+from jax.scipy.special import gammaln
 
 from jaxneedle.geometry import conic, ellipse_fit
 from jaxneedle.observations.densities import LOG_2PI
@@ -37,7 +52,7 @@ NOT_ELLIPSE_LOG_LIKELIHOOD = -50.0
 class EllipseFeatures(NamedTuple):
     params: Array  # (C, 5) fitted centre x, y, major, minor (px), angle (rad)
     whitening: Array  # (C, 5, 5) W with W^T W = S^-1 (S: the residual covariance)
-    log_norm: Array  # (C,) -0.5 log det(2 pi S)
+    log_norm: Array  # (C,) log of the density's peak (``student_t_log_norm`` - 0.5 log det S)
     ok: Array  # (C,) bool: the fit is an ellipse
     status: Array  # (C,) int32 fit status (see ellipse_fit.EllipseFit)
 
@@ -86,11 +101,49 @@ def prepare_ep(frame: Frame, params: ObsParams) -> EllipseFeatures:
         ok = (status == 0) & jnp.all(jnp.isfinite(chol)) & jnp.all(jnp.isfinite(vec))
         chol = jnp.where(ok, chol, jnp.diag(params.ep_std))
         whitening = jax.scipy.linalg.solve_triangular(chol, jnp.eye(5, dtype=cov.dtype), lower=True)
-        log_norm = -jnp.sum(jnp.log(jnp.diagonal(chol))) - 2.5 * LOG_2PI
+        log_norm = student_t_log_norm(params.ep_dof, params.ep_cov_scale) - jnp.sum(
+            jnp.log(jnp.diagonal(chol))
+        )
         return vec, whitening, log_norm, ok, status
 
     vec, whitening, log_norm, ok, status = jax.vmap(one_camera)(pts, valid, params.sigma_px)
     return EllipseFeatures(params=vec, whitening=whitening, log_norm=log_norm, ok=ok, status=status)
+
+
+#: Below this ``dof / 2`` the t's normaliser uses ``lgamma``; above it, its series.
+_SERIES_HALF_DOF = 1e3
+
+
+def student_t_log_norm(dof: Array, cov_scale: Array) -> Array:
+    """``log`` of the normaliser of a 5-dimensional Student t with ``dof`` degrees of
+    freedom and scale matrix ``cov_scale * S``, without the ``-0.5 log det S`` term:
+    ``lgamma((dof + 5) / 2) - lgamma(dof / 2) - 2.5 log(dof pi cov_scale)``.
+
+    Written as ``g(dof) - 2.5 log(2 pi cov_scale)`` with ``g = lgamma(a + 5/2) -
+    lgamma(a) - 5/2 log a`` (``a = dof / 2``), which tends to 0: ``dof = inf`` gives the
+    Gaussian's ``-2.5 log(2 pi cov_scale)``, and large ``dof`` take ``g``'s series (the
+    two ``lgamma`` s would cancel to float32 round-off)."""
+    a = 0.5 * dof
+    small = a < _SERIES_HALF_DOF
+    a_small = jnp.where(small, a, 1.0)
+    a_large = jnp.where(small, _SERIES_HALF_DOF, a)
+    direct = gammaln(a_small + 2.5) - gammaln(a_small) - 2.5 * jnp.log(a_small)
+    series = 1.875 / a_large - 1.25 / a_large**2  # b(b-1)/(2a) - b(b-1)(2b-1)/(12a^2), b=5/2
+    g = jnp.where(small, direct, series)
+    return g - 2.5 * (LOG_2PI + jnp.log(cov_scale))
+
+
+def student_t_penalty(quad: Array, dof: Array, cov_scale: Array) -> Array:
+    """``-log`` of the t density's shape at a squared whitened residual ``quad`` (``S``
+    whitened): ``(dof + 5) / 2 * log(1 + quad / (dof cov_scale))``; for ``dof = inf``,
+    ``quad / (2 cov_scale)``.  ``log(1 + x)``, not ``log1p``: it stays vectorised in the
+    particles' loop on the CPU, and its absolute error (float32 round-off of ``1 + x``
+    times ``(dof + 5) / 2``) is far below a nat for the t's usual few degrees of
+    freedom."""
+    finite = jnp.isfinite(dof)
+    nu = jnp.where(finite, dof, 1.0)
+    t = 0.5 * (nu + 5.0) * jnp.log(1.0 + quad / (nu * cov_scale))
+    return jnp.where(finite, t, 0.5 * quad / cov_scale)
 
 
 def wrap_half_pi(angle_rad: Array) -> Array:
@@ -102,7 +155,7 @@ def wrap_half_pi(angle_rad: Array) -> Array:
 def ep_log_likelihood(
     view: NeedleView, feats: EllipseFeatures, scene: Scene, params: ObsParams
 ) -> Array:
-    """Sum over cameras of ``log N(fitted; particle's ellipse, S)``.
+    """Sum over cameras of ``log t(fitted - particle's ellipse; ep_dof, ep_cov_scale S)``.
 
     Scalar by scalar with a Python loop over the cameras (the pixel conic, its ellipse
     and the whitened residual written out): elementwise under ``vmap``, where the
@@ -116,6 +169,7 @@ def ep_log_likelihood(
         res[4] = wrap_half_pi(res[4])
         w = feats.whitening[c]
         quad = sum(sum(w[i, j] * res[j] for j in range(5)) ** 2 for i in range(5))
-        ll = jnp.where(is_ell, -0.5 * quad + feats.log_norm[c], NOT_ELLIPSE_LOG_LIKELIHOOD)
+        shape = student_t_penalty(quad, params.ep_dof, params.ep_cov_scale)
+        ll = jnp.where(is_ell, feats.log_norm[c] - shape, NOT_ELLIPSE_LOG_LIKELIHOOD)
         total = total + jnp.where(feats.ok[c], ll, 0.0)
     return total

@@ -16,6 +16,10 @@ class ObsParams(NamedTuple):
     outlier_prob: Array  # () weight of the uniform outlier component (`robust`)
     nccs_gain: Array  # () log-weight per unit of normalised cross-correlation
     nccs_width_px: Array  # () std of the rendered needle's Gaussian profile (px)
+    # () Student-t degrees of freedom of the ellipse-parameter residual (inf: Gaussian)
+    ep_dof: Array
+    # () factor on the ellipse-parameter residual's covariance S (the t's scale is c S)
+    ep_cov_scale: Array
 
 
 def default_obs_params(
@@ -27,6 +31,8 @@ def default_obs_params(
     outlier_prob: float = 0.05,
     nccs_gain: float = 30.0,
     nccs_width_px: float = 1.5,
+    ep_dof: float = 3.0,
+    ep_cov_scale: float = 8.0,
     dtype=jnp.float32,
 ) -> ObsParams:
     """Sensible defaults; ``pixel_sigma`` is a scalar or one value per camera."""
@@ -38,4 +44,6 @@ def default_obs_params(
         outlier_prob=jnp.asarray(outlier_prob, dtype),
         nccs_gain=jnp.asarray(nccs_gain, dtype),
         nccs_width_px=jnp.asarray(nccs_width_px, dtype),
+        ep_dof=jnp.asarray(ep_dof, dtype),
+        ep_cov_scale=jnp.asarray(ep_cov_scale, dtype),
     )
