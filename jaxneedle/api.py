@@ -48,13 +48,14 @@ DEFAULT_REINIT_AFTER = 3
 #: detections disagree with the noise model.
 GAUSSIAN_INCONSISTENCY_NATS = 3.0
 #: The track-loss threshold of the ellipse-parameter models (``1pt+ep``, ``2pt+ep``): each
-#: weighed ellipse fit counts as one observation whose deficit is half a chi-square with
-#: five degrees of freedom under the linearised fit covariance, and more for the short
-#: arcs' wild fits.  Clean frames of the paper scene (sigma 0.5-1.5 px, static and
-#: moving, N = 1000, 720 frames per model) sit at 1.4 on average, 4.5-5.5 at the 99th
-#: percentile, at most 13.9, and 3 flagged 5-7 % of them.  With 8, 4 of 960 other clean
-#: frames of ``1pt+ep`` were flagged and none of ``2pt+ep``, and the errors were those of
-#: the filter without the test; every frame of a tail / tip swap was flagged (README,
+#: weighed ellipse fit counts as one observation.  Chosen under the Gaussian fit density
+#: (before the Student t), whose deficit is half a chi-square with five degrees of
+#: freedom under the linearised fit covariance, and more for the short arcs' wild fits:
+#: clean frames of the paper scene (sigma 0.5-1.5 px, static and moving, N = 1000, 720
+#: frames per model) sat at 1.4 on average, 4.5-5.5 at the 99th percentile, at most 13.9,
+#: and 3 flagged 5-7 % of them.  Under the t (``benchmarks/ep_flags.py``, 960 other
+#: clean frames per model), 8 flags none and 3 flags 18 of ``1pt+ep`` and 1 of
+#: ``2pt+ep``; with either, every frame of a tail / tip swap is flagged (README,
 #: Reliability).
 EP_INCONSISTENCY_NATS = 8.0
 #: Tempered update of a frame flagged inconsistent (``FilterConfig.inconsistent_ess_floor``)

@@ -382,7 +382,7 @@ def reference_log_likelihood(
                 body_peak = densities.with_outliers(body_peak, obs.outlier_prob, -log_len)
             body_peak = body_peak[:, None]
         ref += jnp.sum(jnp.where(body_valid, body_peak, 0.0))
-    if model.ellipse:  # the Gaussian's peak per camera whose fit is weighed
+    if model.ellipse:  # the density's peak (Student t) per camera whose fit is weighed
         fits = ep.prepare_ep(presets.zero_invalid(frame), obs) if feats is None else feats.ellipse
         ref += jnp.sum(jnp.where(fits.ok, fits.log_norm, 0.0))
     return ref
