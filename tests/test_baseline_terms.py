@@ -175,6 +175,37 @@ def test_ep_t_normaliser_is_continuous_at_its_series_switch(x64):
     assert math.isclose(got, -2.5 * math.log(2 * math.pi * 1.7), rel_tol=1e-14)
 
 
+def test_ep_t_penalty_in_float32_matches_float64_for_any_dof():
+    """The t's shape term and its derivative in float32 (the filter's dtype) against
+    float64 ``log1p`` and the analytic derivative, from 3 to 1e7 degrees of freedom and
+    from tiny to large residuals: a float32 ``log(1 + x)`` keeps no digit of ``x`` below
+    6e-8, and scored the small residuals of a t with many degrees of freedom 0."""
+    quad = np.r_[0.0, 1e-6, 1e-3, 0.02, 0.5, 2.0, 5.0, 30.0, 1e3, 1e6]
+    for dof in (3.0, 30.0, 1e4, 1e6, 1e7, np.inf):
+        for scale in (1.0, 8.0):
+            got = np.asarray(
+                ep.student_t_penalty(
+                    jnp.asarray(quad, jnp.float32), jnp.float32(dof), jnp.float32(scale)
+                ),
+                np.float64,
+            )
+            if np.isinf(dof):
+                want = 0.5 * quad / scale
+            else:
+                want = 0.5 * (dof + 5.0) * np.log1p(quad / (dof * scale))
+            np.testing.assert_allclose(got, want, rtol=2e-6, atol=1e-12, err_msg=str(dof))
+            # d/dquad, against the analytic (dof + 5) / (2 (dof scale + quad)).
+            grad = jax.vmap(jax.grad(ep.student_t_penalty), (0, None, None))(
+                jnp.asarray(quad, jnp.float32), jnp.float32(dof), jnp.float32(scale)
+            )
+            want_grad = (
+                np.full_like(quad, 0.5 / scale)
+                if np.isinf(dof)
+                else 0.5 * (dof + 5.0) / (dof * scale + quad)
+            )
+            np.testing.assert_allclose(np.asarray(grad, np.float64), want_grad, rtol=2e-6)
+
+
 def test_ep_features_stay_finite_for_a_wild_fit_on_clean_data():
     """A clean simulated frame (paper scene, moving, seed 2, frame 6) whose camera-1 fit
     has semi-axes of 1459 x 111 px: its covariance's float32 Cholesky gave NaN, so every
