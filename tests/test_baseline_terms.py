@@ -204,6 +204,9 @@ def test_ep_t_penalty_in_float32_matches_float64_for_any_dof():
                 else 0.5 * (dof + 5.0) / (dof * scale + quad)
             )
             np.testing.assert_allclose(np.asarray(grad, np.float64), want_grad, rtol=2e-6)
+            # An infinite residual (an overflowing particle) costs inf, not NaN.
+            at_inf = ep.student_t_penalty(jnp.float32(np.inf), jnp.float32(dof), jnp.float32(scale))
+            assert float(at_inf) == np.inf
 
 
 def test_ep_features_stay_finite_for_a_wild_fit_on_clean_data():

@@ -133,25 +133,18 @@ def student_t_log_norm(dof: Array, cov_scale: Array) -> Array:
     return g - 2.5 * (LOG_2PI + jnp.log(cov_scale))
 
 
-@jax.custom_jvp
 def _log1p(x: Array) -> Array:
     """``log(1 + x)`` for ``x >= 0`` to a few float32 ulps: ``log(u) * x / (u - 1)`` with
-    ``u = 1 + x`` (the rounding of ``u`` cancels; ``x`` itself where ``u`` rounds to 1),
-    with the derivative ``1 / (1 + x)`` (differentiated as written, the rounding would
-    reach it: 16 % off at ``x = 1e-7``).  Not ``jnp.log1p``, which does not stay
-    vectorised in the particles' loop on the CPU; and not ``log(1 + x)`` alone, which
-    keeps no digit of an ``x`` below 6e-8 in float32: a t with 1e6 degrees of freedom
-    scored every small residual 0."""
+    ``u = 1 + x`` (the rounding of ``u`` cancels, in the value and in its derivative;
+    ``x`` itself where ``u`` rounds to 1, ``inf`` at ``inf``).  Not ``jnp.log1p``, which
+    does not stay vectorised in the particles' loop on the CPU; and not ``log(1 + x)``
+    alone, which keeps no digit of an ``x`` below 6e-8 in float32: a t with 1e6 degrees
+    of freedom scored every small residual 0."""
     u = 1.0 + x
     d = u - 1.0
     exact = d == 0.0
-    return jnp.where(exact, x, jnp.log(u) * (x / jnp.where(exact, 1.0, d)))
-
-
-@_log1p.defjvp
-def _log1p_jvp(primals, tangents):
-    (x,), (t,) = primals, tangents
-    return _log1p(x), t / (1.0 + x)
+    ratio = jnp.where(exact | jnp.isinf(x), 1.0, x / jnp.where(exact, 1.0, d))
+    return jnp.where(exact, x, jnp.log(u) * ratio)
 
 
 def student_t_penalty(quad: Array, dof: Array, cov_scale: Array) -> Array:
