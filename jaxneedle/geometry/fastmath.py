@@ -12,6 +12,8 @@ float32 polynomials instead, elementwise multiply-adds, selects and at most one 
 * ``atan_over``: ``atanf(t) / t``, the factor of a quaternion logarithm, and
   ``arctan2`` built on it;
 
+``log1p`` (``x >= 0``), ``log(1 + x)`` without the float32 rounding of ``1 + x``;
+
 and ``first_argmax``, ``jnp.argmax`` as two plain reductions (any dtype): XLA:CPU runs
 argmax's variadic (value, index) reduction as a scalar loop; ``weighted_outer_sum``, a
 weighted scatter matrix as k (k + 1) / 2 plain reductions (any dtype) instead of a dot.
@@ -87,6 +89,20 @@ def arccos(c: Array) -> Array:
     asin_x = x + x * z * _poly(z, _ASIN_COEFFS)
     acos_abs = jnp.where(big, 2.0 * asin_x, 0.5 * jnp.pi - asin_x)  # arccos(|c|)
     return jnp.where(c < 0.0, jnp.pi - acos_abs, acos_abs)
+
+
+def log1p(x: Array) -> Array:
+    """``log(1 + x)`` for ``x >= 0`` to a few ulps: ``log(u) * x / (u - 1)`` with
+    ``u = 1 + x`` (the rounding of ``u`` cancels, in the value and in its derivative;
+    ``x`` itself where ``u`` rounds to 1, ``inf`` at ``inf``).  Not ``jnp.log1p``, which
+    does not stay vectorised in a fused per-particle loop on the CPU (``prng.erfinv``);
+    and not ``log(1 + x)`` alone, which keeps no digit of an ``x`` below 6e-8 in float32
+    (a Student t with 1e6 degrees of freedom scored every small residual 0)."""
+    u = 1.0 + x
+    d = u - 1.0
+    exact = d == 0.0
+    ratio = jnp.where(exact | jnp.isinf(x), 1.0, x / jnp.where(exact, 1.0, d))
+    return jnp.where(exact, x, jnp.log(u) * ratio)
 
 
 def atan_over(t: Array) -> Array:

@@ -40,7 +40,7 @@ import jax.numpy as jnp
 from jax import Array
 from jax.scipy.special import gammaln
 
-from jaxneedle.geometry import conic, ellipse_fit
+from jaxneedle.geometry import conic, ellipse_fit, fastmath
 from jaxneedle.observations.densities import LOG_2PI
 from jaxneedle.observations.params import ObsParams
 from jaxneedle.observations.view import NeedleView, conic_entries
@@ -101,11 +101,10 @@ def prepare_ep(frame: Frame, params: ObsParams) -> EllipseFeatures:
         ok = (status == 0) & jnp.all(jnp.isfinite(chol)) & jnp.all(jnp.isfinite(vec))
         chol = jnp.where(ok, chol, jnp.diag(params.ep_std))
         whitening = jax.scipy.linalg.solve_triangular(chol, jnp.eye(5, dtype=cov.dtype), lower=True)
-        log_norm = student_t_log_norm(params.ep_dof, params.ep_cov_scale) - jnp.sum(
-            jnp.log(jnp.diagonal(chol))
-        )
+        log_norm = t_log_norm - jnp.sum(jnp.log(jnp.diagonal(chol)))
         return vec, whitening, log_norm, ok, status
 
+    t_log_norm = student_t_log_norm(params.ep_dof, params.ep_cov_scale)  # the cameras share it
     vec, whitening, log_norm, ok, status = jax.vmap(one_camera)(pts, valid, params.sigma_px)
     return EllipseFeatures(params=vec, whitening=whitening, log_norm=log_norm, ok=ok, status=status)
 
@@ -133,27 +132,13 @@ def student_t_log_norm(dof: Array, cov_scale: Array) -> Array:
     return g - 2.5 * (LOG_2PI + jnp.log(cov_scale))
 
 
-def _log1p(x: Array) -> Array:
-    """``log(1 + x)`` for ``x >= 0`` to a few float32 ulps: ``log(u) * x / (u - 1)`` with
-    ``u = 1 + x`` (the rounding of ``u`` cancels, in the value and in its derivative;
-    ``x`` itself where ``u`` rounds to 1, ``inf`` at ``inf``).  Not ``jnp.log1p``, which
-    does not stay vectorised in the particles' loop on the CPU; and not ``log(1 + x)``
-    alone, which keeps no digit of an ``x`` below 6e-8 in float32: a t with 1e6 degrees
-    of freedom scored every small residual 0."""
-    u = 1.0 + x
-    d = u - 1.0
-    exact = d == 0.0
-    ratio = jnp.where(exact | jnp.isinf(x), 1.0, x / jnp.where(exact, 1.0, d))
-    return jnp.where(exact, x, jnp.log(u) * ratio)
-
-
 def student_t_penalty(quad: Array, dof: Array, cov_scale: Array) -> Array:
     """``-log`` of the t density's shape at a squared whitened residual ``quad`` (``S``
     whitened): ``(dof + 5) / 2 * log(1 + quad / (dof cov_scale))``; for ``dof = inf``,
     ``quad / (2 cov_scale)``."""
     finite = jnp.isfinite(dof)
     nu = jnp.where(finite, dof, 1.0)
-    t = 0.5 * (nu + 5.0) * _log1p(quad / (nu * cov_scale))
+    t = 0.5 * (nu + 5.0) * fastmath.log1p(quad / (nu * cov_scale))
     return jnp.where(finite, t, 0.5 * quad / cov_scale)
 
 
