@@ -354,12 +354,17 @@ def _first_initialisable_frame(seq: Sequence) -> int:
     counts = (
         seq.tail_valid.astype(int) + seq.tip_valid.astype(int) + seq.body_valid.sum(axis=2)
     )  # (T, C)
-    usable = (counts >= 5) & seq.tail_valid
-    frames = np.flatnonzero(usable.any(axis=1))
+    fits = ((counts >= 5) & seq.tail_valid).any(axis=1)  # an ellipse fit
+    # Or the tail and the tip triangulated from two cameras, and a body point
+    # (``circle_pose.chord_pose_candidates``).
+    ends = (seq.tail_valid & seq.tip_valid).sum(axis=1) >= 2
+    chord = ends & seq.body_valid.any(axis=(1, 2))
+    frames = np.flatnonzero(fits | chord)
     if frames.size == 0:
         raise ValueError(
             "init_pose: the sequence has no init_pose and no frame in which a camera sees "
-            "the tail and at least 5 points (needed to initialise from the detections)"
+            "the tail and at least 5 points, or two cameras see the tail and the tip and "
+            "a body point is seen (needed to initialise from the detections)"
         )
     return int(frames[0])
 
@@ -1126,7 +1131,8 @@ class Tracker:
         ``detection_image`` (an all-zero image: none this frame); None otherwise.
 
         Before the first usable frame (no init_pose: a camera must see the tail and >= 5
-        points) nothing is tracked: the prior comes from that frame's detections, so
+        points, or two cameras the tail and the tip, with a body point seen) nothing is
+        tracked: the prior comes from that frame's detections, so
         earlier actions do not matter, and the returned estimate has status
         ``STATUS_NO_DETECTIONS``, zeros as pose and an infinite covariance.
         """

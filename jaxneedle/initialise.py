@@ -2,7 +2,8 @@
 
 Either a Gaussian around a given ``init_pose``, or — like the paper's automatic start —
 from the detections of the first frames, sharpened by a short window of frames: every
-camera's fitted ellipse gives two circle poses (``geometry.circle_pose``), in each of
+camera's fitted ellipse gives two circle poses (``geometry.circle_pose``; a camera with
+too few points for a fit, the two of the stereo tail-tip chord instead), in each of
 the window's first ``START_FRAMES`` frames (moved back to the first frame by the
 actions); each candidate is refined by Levenberg-Marquardt on the window's reprojection
 residuals (tail, tip, and the body points' distances to the projected arc, in all
@@ -270,6 +271,33 @@ def prior_from_frames(
             fit="fitzgibbon",
         )
     )(starts)  # (J, 2C, 6), (J, 2C)
+
+    # A camera without an ellipse fit (fewer than five points: a detector that drops body
+    # points) takes the two candidates of the triangulated tail-tip chord instead, where
+    # two cameras saw both ends.  Under a ``cond``, so that a window in which every
+    # camera has its fit runs the same program as before (the same poses bit for bit).
+    def with_chords(poses_ok):
+        poses, ok = poses_ok
+        chord_poses, _, chord_ok = jax.vmap(
+            lambda f: circle_pose.chord_pose_candidates(
+                scene.intrinsics,
+                scene.extrinsics,
+                scene.radius_m,
+                scene.arc_rad,
+                f.tail_px,
+                f.tail_valid,
+                f.tip_px,
+                f.tip_valid,
+                f.body_px,
+                f.body_valid,
+            )
+        )(starts)  # (J, 2, 6), (J, 2)
+        n_cams = ok.shape[1] // 2
+        fill = ~ok & jnp.tile(chord_ok, (1, n_cams))
+        poses = jnp.where(fill[..., None], jnp.tile(chord_poses, (1, n_cams, 1)), poses)
+        return poses, ok | fill
+
+    poses, ok = lax.cond(jnp.all(ok), lambda po: po, with_chords, (poses, ok))
     poses = jax.vmap(back_to_first_frame, in_axes=(0, None, 0))(
         poses, frames.action[:num_starts], jnp.arange(num_starts)
     )

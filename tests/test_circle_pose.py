@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -10,9 +11,11 @@ import pytest
 from jaxneedle.geometry import so3
 from jaxneedle.geometry.circle_pose import (
     best_pose_from_frame,
+    chord_pose_candidates,
     circle_from_conic,
     needle_pose_candidates,
     pose_candidates_from_frame,
+    triangulate_point,
 )
 from jaxneedle.geometry.ellipse_fit import fit_ellipse_direct, fit_ellipse_fitzgibbon
 
@@ -362,6 +365,84 @@ def test_stereo_float32_best_pose_with_fitzgibbon():
     r_err, c_err = _best_errors(np.asarray(pose, np.float64), rot, center)
     correct = (r_err < 5e-3) & (c_err < 2e-4)  # observed max: 7e-4 rad, 5e-5 m
     assert correct.mean() >= 0.99, correct.mean()
+
+
+def test_triangulated_point_matches_opencv(x64):
+    """Noise-free stereo tails: the midpoint triangulation gives the true point, as
+    ``cv2.triangulatePoints`` (linear DLT) does; one camera, or none, is not enough."""
+    frames = stereo_frames(np.random.default_rng(17), 64)
+    ks, exts, radius, _, tails, _, _, rot, center = frames
+    run = jax.jit(jax.vmap(triangulate_point))
+    point, ok = run(*map(jnp.asarray, (tails, np.ones((64, 2), bool), ks, exts)))
+    truth = center + radius[:, None] * rot[:, :, 0]  # the tail, (r, 0, 0) in the needle
+    assert np.all(np.asarray(ok))
+    np.testing.assert_allclose(np.asarray(point), truth, atol=1e-9)
+    for i in range(0, 64, 8):
+        proj = [ks[i, c] @ exts[i, c, :3] for c in range(2)]
+        hom = cv2.triangulatePoints(proj[0], proj[1], tails[i, 0, :, None], tails[i, 1, :, None])
+        np.testing.assert_allclose(np.asarray(point[i]), hom[:3, 0] / hom[3, 0], atol=1e-9)
+    for valid in ([True, False], [False, False]):
+        v = np.tile(valid, (64, 1))
+        pt, ok = run(*map(jnp.asarray, (tails, v, ks, exts)))
+        assert not np.any(np.asarray(ok)) and np.all(np.asarray(pt) == 0.0)
+
+
+def _chord_inputs(frames, dtype, body_per_camera):
+    (ks, exts, radius, arc, tails, tips, bodies), (tail_ok, tip_ok, body_ok) = _frame_inputs(
+        frames, dtype
+    )
+    body_ok[:, :, body_per_camera:] = False  # at most 4 points per camera: no ellipse fit
+    return ks, exts, radius, arc, tails, tail_ok, tips, tip_ok, bodies, body_ok
+
+
+def test_chord_candidates_contain_the_true_pose(x64):
+    """Noise-free stereo frames whose cameras see the tail, the tip and one or two body
+    points (too few for an ellipse fit): in 99 % of them one of the two candidates is
+    the true pose up to the grid's step, on a fine grid (720 angles, a quarter degree
+    apart) and on the default one (180; measured: 99th percentiles 0.009 and 0.02 rad),
+    for the refinement to finish.  (With one body point per camera a few frames have
+    a second pose that explains them as well: 1.4 rad away.)"""
+    frames = stereo_frames(np.random.default_rng(18), NUM_CASES)
+    rot, center = frames[-2], frames[-1]
+    for body_per_camera in (1, 2):
+        args = _chord_inputs(frames, jnp.float64, body_per_camera)
+        _, _, _, _, _, _, _, _, _, body_ok = args
+        ellipse_ok = np.asarray(jax.jit(jax.vmap(pose_candidates_from_frame))(*args)[2])
+        assert not np.any(ellipse_ok)  # no camera has five points
+        for num_angles, max_rad, max_m in ((720, 0.0045, 1e-4), (180, 0.03, 5e-4)):
+            run = jax.jit(
+                jax.vmap(lambda *a, n=num_angles: chord_pose_candidates(*a, num_angles=n))
+            )
+            poses, score, ok = map(np.asarray, run(*args))
+            assert poses.shape == (NUM_CASES, 2, 6) and np.all(ok) and np.all(np.isfinite(poses))
+            r_err = np.stack(
+                [_best_errors(poses[:, k], rot, center)[0] for k in range(2)], axis=1
+            ).min(axis=1)
+            c_err = np.stack(
+                [_best_errors(poses[:, k], rot, center)[1] for k in range(2)], axis=1
+            ).min(axis=1)
+            assert np.quantile(r_err, 0.99) < max_rad, (body_per_camera, num_angles, r_err.max())
+            assert np.quantile(c_err, 0.99) < max_m, (body_per_camera, num_angles, c_err.max())
+            assert np.all(score[:, 0] <= score[:, 1])  # the best grid angle comes first
+
+
+def test_chord_candidates_need_both_ends_in_two_cameras_and_a_body_point():
+    frames = stereo_frames(np.random.default_rng(19), 4)
+    args = list(_chord_inputs(frames, jnp.float32, 2))
+    run = jax.jit(jax.vmap(chord_pose_candidates))
+    assert np.all(np.asarray(run(*args)[2]))
+    for index, column in ((5, 1), (7, 0)):  # the tail or the tip missing in one camera
+        bad = list(args)
+        bad[index] = np.asarray(bad[index]).copy()
+        bad[index][:, column] = False
+        poses, score, ok = map(np.asarray, run(*bad))
+        assert not np.any(ok) and np.all(np.isinf(score)) and np.all(poses == 0.0)
+    no_body = list(args)
+    no_body[9] = np.zeros_like(np.asarray(args[9]))
+    assert not np.any(np.asarray(run(*no_body)[2]))
+    mono = [a[:, :1] if i not in (2, 3) else a for i, a in enumerate(args)]
+    poses, _, ok = map(np.asarray, run(*mono))
+    assert not np.any(ok) and np.all(np.isfinite(poses))
 
 
 def test_bad_frame_inputs_raise():

@@ -200,3 +200,58 @@ def test_a_prior_moved_back_through_the_actions_keeps_its_covariance():
     cov = np.cov(d.T)
     assert abs(cov[0, 1]) < 5e-4 and abs(cov[0, 2]) < 5e-4, cov
     np.testing.assert_allclose(np.asarray(pos).mean(axis=0), mean[:3], atol=1e-4)
+
+
+def test_a_stereo_start_needs_no_ellipse_fit():
+    """Two body points per camera (four points: no camera can fit an ellipse).  Such a
+    sequence had no frame to start from (``init_pose: ... no frame``); the tail and tip
+    triangulated from the two cameras now give the start (``chord_pose_candidates``), and
+    the track ends on the needle (measured: 0.33 mm, 0.92 deg).  One camera alone still
+    cannot start, and says so."""
+    sim = simulate(scene="paper", motion="moving", num_frames=16, sigma_px=1.0, seed=2, num_body=2)
+    seq = sim.sequence
+    assert api._first_initialisable_frame(seq) == 0
+    r = jn.track(seq, model="2pt+em", num_particles=256)
+    e = metrics.pose_errors(r.pose, seq.gt_pose)
+    assert e["position_mm"][-1] < 1.0 and e["rotation_deg"][-1] < 3.0, e
+    mono = simulate(scene="mono", num_frames=4, seed=2, num_body=2).sequence
+    with pytest.raises(ValueError, match=r"^init_pose: .*or two cameras see the tail and the tip"):
+        jn.track(mono, num_particles=16)
+
+
+def test_a_camera_without_a_fit_takes_the_chord_candidates(monkeypatch):
+    """30 % of the detections dropped (seed 0): in the start window only one camera of one
+    frame has five points, and its ellipse's candidates are 94 and 169 deg off; the
+    start followed the better one and the track stayed 75-92 deg off for all 20 frames.
+    With the triangulated chord's candidates in the slots of the cameras without a fit,
+    the heaviest component is the needle (measured: 0.09 mm, 1.2 deg); without them
+    (patched out here) it is not."""
+    from jaxneedle.geometry import circle_pose
+
+    seq = simulate("paper", num_frames=20, sigma_px=1.0, seed=0, drop_rate=0.3).sequence
+    t0 = api._first_initialisable_frame(seq)
+    window = seq._replace(
+        **{k: getattr(seq, k)[t0 : t0 + 10] for k in ("tail", "tail_valid", "tip", "tip_valid")},
+        body=seq.body[t0 : t0 + 10],
+        body_valid=seq.body_valid[t0 : t0 + 10],
+        actions=seq.actions[t0 : t0 + 10],
+        gt_pose=seq.gt_pose[t0 : t0 + 10],
+    )
+    mm, deg = _heaviest_error(window)
+    assert mm < 1.0 and deg < 3.0, (mm, deg)
+
+    def no_chord(*args, **kwargs):
+        poses, score, ok = chord_pose_candidates(*args, **kwargs)
+        return poses, score, jnp.zeros_like(ok)
+
+    chord_pose_candidates = circle_pose.chord_pose_candidates
+    monkeypatch.setattr(circle_pose, "chord_pose_candidates", no_chord)
+    scene, frames = api.scene_from_sequence(window), api.frames_from_sequence(window)
+    # A new function to trace (jax.jit would reuse the trace of prior_from_frames made
+    # before the patch).
+    prior, _ = jax.jit(lambda f, s, g: initialise.prior_from_frames(f, s, g))(
+        frames, scene, jnp.ones(2, jnp.float32)
+    )
+    best = np.asarray(prior.means)[int(np.argmax(np.asarray(prior.weights)))]
+    e = metrics.pose_errors(best[None].astype(np.float64), window.gt_pose[:1])
+    assert e["rotation_deg"][0] > 30.0, e

@@ -4,7 +4,10 @@ A circle of known radius seen as an ellipse has exactly two poses that explain t
 ellipse (Safaee-Rad et al. 1992; Chen et al. 2004).  This module computes both,
 resolves the roll about the normal from the tail pixel and the side (which way the
 arc runs) from the tip and body pixels, and scores the candidates of all cameras of
-a rig by their reprojection cost so that stereo picks the consistent one.
+a rig by their reprojection cost so that stereo picks the consistent one.  Without an
+ellipse (fewer than five points in every camera) a stereo rig still gives candidates:
+the tail and tip triangulated, and the circle turned about their chord
+(``chord_pose_candidates``).
 
 Functions act on one conic / one frame; vmap over batches at the call site.  All are
 jit-, vmap- and grad-safe (``jnp.linalg.eigh`` only, closed-form 3x3 algebra) and never
@@ -437,6 +440,146 @@ def pose_candidates_from_frame(
     poses = jnp.concatenate([ctr_ref, omega], axis=-1)
     poses = jnp.where(ok[:, None] & jnp.isfinite(poses), poses, 0.0)
     return poses, score, ok
+
+
+def triangulate_point(
+    px: Array, valid: Array, intrinsics: Array, extrinsics: Array
+) -> tuple[Array, Array]:
+    """The reference-frame point closest (least squares) to the rays of its pixels.
+
+    Minimises ``sum_c |(I - d_c d_c^T)(X - o_c)|^2`` over the cameras that saw it (ray
+    ``o_c + s d_c``, unit ``d_c``): the midpoint triangulation, solved in closed form
+    (adjugate, no LAPACK call under ``vmap``).
+
+    Args:
+      px: (C, 2) pixels; valid: (C,) bool; intrinsics (C, 3, 3); extrinsics (C, 4, 4).
+
+    Returns:
+      (point (3,), ok () bool: at least two cameras with rays that are not parallel,
+      and the point in front of every camera that saw it)
+    """
+    dtype = px.dtype
+    r_ext, t_ext = extrinsics[:, :3, :3], extrinsics[:, :3, 3]
+    m = jax.vmap(camera.normalized_from_pixel)(px, intrinsics)  # (C, 2)
+    ray_cam = jnp.concatenate([m, jnp.ones(m.shape[:-1] + (1,), dtype)], axis=-1)
+    d = jnp.einsum("cji,cj->ci", r_ext, ray_cam)  # R^T ray
+    d = d / jnp.sqrt(jnp.sum(d * d, axis=-1, keepdims=True))
+    origin = -jnp.einsum("cji,cj->ci", r_ext, t_ext)  # -R^T t
+    w = valid.astype(dtype)
+    proj = jnp.eye(3, dtype=dtype) - d[:, :, None] * d[:, None, :]  # (C, 3, 3)
+    a = jnp.einsum("c,cij->ij", w, proj)
+    rhs = jnp.einsum("c,cij,cj->i", w, proj, origin)
+    adj = jnp.stack([jnp.cross(a[1], a[2]), jnp.cross(a[2], a[0]), jnp.cross(a[0], a[1])], 1)
+    det = a[0] @ jnp.cross(a[1], a[2])
+    # Two rays at an angle t give det = 2 sin(t)^2: below 1e-8 (t under 0.004 deg) the
+    # depth is not determined.
+    ok = (jnp.sum(w) >= 2.0) & (jnp.abs(det) > 1e-8)
+    point = (adj @ rhs) / jnp.where(ok, det, 1.0)
+    depth = jnp.einsum("cij,j->ci", r_ext, point) + t_ext  # (C, 3)
+    ok = ok & jnp.all(jnp.where(valid, depth[:, 2] > camera.MIN_DEPTH_M, True))
+    return jnp.where(ok, point, 0.0), ok
+
+
+#: Rotations about the tail-tip chord tried by ``chord_pose_candidates`` (2 deg apart:
+#: the Sampson cost of a thin ellipse changes fast with the angle, and with 24 the best
+#: grid angle was not the true pose's neighbour in 10 % of noise-free stereo frames with
+#: one body point per camera, with 180 in 0.8 %; ``tests/test_circle_pose.py``).
+CHORD_ANGLES = 180
+
+
+def chord_pose_candidates(
+    intrinsics: Array,
+    extrinsics: Array,
+    radius_m: Array,
+    arc_rad: Array,
+    tail_px: Array,
+    tail_valid: Array,
+    tip_px: Array,
+    tip_valid: Array,
+    body_px: Array,
+    body_valid: Array,
+    num_angles: int = CHORD_ANGLES,
+) -> tuple[Array, Array, Array]:
+    """Two needle pose candidates from the triangulated tail and tip (no ellipse fit).
+
+    For a frame in which no camera sees the five points an ellipse fit needs, but two
+    cameras see both the tail and the tip (a rig that drops body points).  The tail and
+    the tip are triangulated (``triangulate_point``); every circle of radius
+    ``radius_m`` whose arc of ``arc_rad`` runs from one to the other is the chord's
+    circle turned by an angle ``psi`` about the chord.  ``num_angles`` values of
+    ``psi`` are scored by all cameras' reprojection cost (``_candidate_cost``: tail,
+    tip, and the body points' Sampson distances to the projected ellipse), and the best
+    grid angle and the best other local minimum are returned (a half circle turned by
+    pi about its chord has the same ellipse, and a body point seen by one camera
+    leaves two angles).  They are starting points: the caller refines them with
+    arc-aware residuals (``initialise.refine_pose``).  (Not the side choice's plane
+    back-projection, ``_clamped_arc_residual2``: it scores a pixel whose ray misses the
+    plane as 0, and as the plane turns about the chord some ray does.)
+
+    The chord's circle: centre ``b = m + r cos(arc / 2) (z x c)``, with ``m`` the
+    chord's midpoint, ``c`` its direction and ``z`` the needle normal (``z . c = 0``);
+    tail ``m - r sin(arc / 2) c`` (the triangulated chord's length is not imposed),
+    ``x = (tail - b) / r``, ``y = z x x``.
+
+    Returns:
+      poses_ref: (2, 6) ``[b (m), axis-angle of R_ref_needle (rad)]`` (zeros where not
+        ok); score: (2,) px^2 (``+inf`` where not ok); ok: (2,) bool (both False
+        without a triangulated tail and tip, or without a valid body point).
+    """
+    dtype = intrinsics.dtype
+    tail, tail_ok = triangulate_point(tail_px, tail_valid, intrinsics, extrinsics)
+    tip, tip_ok = triangulate_point(tip_px, tip_valid, intrinsics, extrinsics)
+    chord = tip - tail
+    length = _safe_sqrt(jnp.sum(chord * chord))
+    ok = tail_ok & tip_ok & (length > 1e-3 * radius_m) & jnp.any(body_valid)
+    c = chord / jnp.where(ok, length, 1.0)
+    c = jnp.where(ok, c, jnp.asarray([1.0, 0.0, 0.0], dtype))
+    # An orthonormal pair (u, v) perpendicular to c, from the axis least aligned with it.
+    axis = jnp.eye(3, dtype=dtype)[jnp.argmin(jnp.abs(c))]
+    u = jnp.cross(c, axis)
+    u = u / jnp.sqrt(jnp.sum(u * u))
+    v = jnp.cross(c, u)
+    mid = 0.5 * (tail + tip)
+    half = 0.5 * arc_rad
+    tail_m = mid - radius_m * jnp.sin(half) * c
+    psi = jnp.arange(num_angles, dtype=dtype) * (2.0 * jnp.pi / num_angles)
+
+    def pose_at(angle):
+        z = jnp.cos(angle) * u + jnp.sin(angle) * v
+        centre = mid + radius_m * jnp.cos(half) * jnp.cross(z, c)
+        x = (tail_m - centre) / radius_m
+        return jnp.stack([x, jnp.cross(z, x), z], axis=1), centre
+
+    rots, ctrs = jax.vmap(pose_at)(psi)
+
+    def score_one(rot, ctr):
+        costs = jax.vmap(
+            _candidate_cost,
+            in_axes=(None, None, 0, 0, None, None, 0, 0, 0, 0, 0, 0, None),
+        )(
+            rot, ctr, intrinsics, extrinsics, radius_m, arc_rad, tail_px, tail_valid,
+            tip_px, tip_valid, body_px, body_valid, "sampson",
+        )  # fmt: skip
+        return jnp.sum(costs)
+
+    score = jax.vmap(score_one)(rots, ctrs)
+    score = jnp.where(jnp.isfinite(score), score, jnp.inf)
+    best = jnp.argmin(score)
+    # The best other local minimum on the circular grid (else the best grid angle at
+    # least a quarter turn away).
+    prev, nxt = jnp.roll(score, 1), jnp.roll(score, -1)
+    local_min = (score <= prev) & (score <= nxt)
+    steps = jnp.abs(jnp.arange(num_angles) - best)
+    far = jnp.minimum(steps, num_angles - steps) >= num_angles // 4
+    others = jnp.where(local_min & (jnp.arange(num_angles) != best), score, jnp.inf)
+    fallback = jnp.argmin(jnp.where(far, score, jnp.inf))
+    second = jnp.where(jnp.isfinite(jnp.min(others)), jnp.argmin(others), fallback)
+    pick = jnp.stack([best, second])
+    rot_pick, ctr_pick, score_pick = rots[pick], ctrs[pick], score[pick]
+    ok = ok & jnp.isfinite(score_pick)
+    poses = jnp.concatenate([ctr_pick, jax.vmap(so3.log)(rot_pick)], axis=-1)
+    poses = jnp.where(ok[:, None] & jnp.isfinite(poses), poses, 0.0)
+    return poses, jnp.where(ok, score_pick, jnp.inf), ok
 
 
 def best_pose_from_frame(
