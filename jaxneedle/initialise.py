@@ -253,45 +253,34 @@ def prior_from_frames(
     k_window = frames.action.shape[0]
     num_starts = max(1, min(int(start_frames), k_window))
     starts = jax.tree_util.tree_map(lambda a: a[:num_starts], frames)
-    # The ellipse-specific fit: the direct fit (constant fixed to 1) returns a hyperbola on
-    # a third of short noisy arcs; the LM refinement removes the ellipse-specific fit's
-    # shrinkage bias.
-    poses, _, ok = jax.vmap(
-        lambda f: circle_pose.pose_candidates_from_frame(
-            scene.intrinsics,
-            scene.extrinsics,
-            scene.radius_m,
-            scene.arc_rad,
-            f.tail_px,
-            f.tail_valid,
-            f.tip_px,
-            f.tip_valid,
-            f.body_px,
-            f.body_valid,
-            fit="fitzgibbon",
-        )
-    )(starts)  # (J, 2C, 6), (J, 2C)
 
-    # A camera without an ellipse fit (fewer than five points: a detector that drops body
-    # points) takes the two candidates of the triangulated tail-tip chord instead, where
-    # two cameras saw both ends.  Under a ``cond``, so that a window in which every
-    # camera has its fit runs the same program as before (the same poses bit for bit).
-    def with_chords(poses_ok):
-        poses, ok = poses_ok
-        chord_poses, _, chord_ok = jax.vmap(
-            lambda f: circle_pose.chord_pose_candidates(
-                scene.intrinsics,
-                scene.extrinsics,
-                scene.radius_m,
-                scene.arc_rad,
+    def candidates(fn, **kwargs):  # a circle_pose candidate function, per start frame
+        rig = (scene.intrinsics, scene.extrinsics, scene.radius_m, scene.arc_rad)
+        return jax.vmap(
+            lambda f: fn(
+                *rig,
                 f.tail_px,
                 f.tail_valid,
                 f.tip_px,
                 f.tip_valid,
                 f.body_px,
                 f.body_valid,
+                **kwargs,
             )
-        )(starts)  # (J, 2, 6), (J, 2)
+        )(starts)
+
+    # The ellipse-specific fit: the direct fit (constant fixed to 1) returns a hyperbola on
+    # a third of short noisy arcs; the LM refinement removes the ellipse-specific fit's
+    # shrinkage bias.
+    poses, _, ok = candidates(circle_pose.pose_candidates_from_frame, fit="fitzgibbon")
+
+    # A camera without an ellipse fit (fewer than five points: a detector that drops body
+    # points) takes the two candidates of the triangulated tail-tip chord instead, where
+    # two cameras saw both ends.  Under a ``cond``, so that a window in which every
+    # camera has its fit runs the same program as before (the same poses bit for bit).
+    def with_chords(poses_ok):
+        poses, ok = poses_ok  # (J, 2C, 6), (J, 2C)
+        chord_poses, _, chord_ok = candidates(circle_pose.chord_pose_candidates)  # (J, 2, .)
         n_cams = ok.shape[1] // 2
         fill = ~ok & jnp.tile(chord_ok, (1, n_cams))
         poses = jnp.where(fill[..., None], jnp.tile(chord_poses, (1, n_cams, 1)), poses)

@@ -315,6 +315,17 @@ def _candidate_cost(
     return jnp.where(behind, jnp.inf, cost)
 
 
+def _rig_cost(
+    rotation_ref, center_ref, intrinsics, extrinsics, radius_m, arc_rad, detections, body_cost
+):
+    """``_candidate_cost`` summed over the C cameras of a rig; ``detections``: the
+    frame's (tail_px, tail_valid, tip_px, tip_valid, body_px, body_valid)."""
+    costs = jax.vmap(
+        _candidate_cost, in_axes=(None, None, 0, 0, None, None, 0, 0, 0, 0, 0, 0, None)
+    )(rotation_ref, center_ref, intrinsics, extrinsics, radius_m, arc_rad, *detections, body_cost)
+    return jnp.sum(costs)
+
+
 def pose_candidates_from_frame(
     intrinsics: Array,
     extrinsics: Array,
@@ -412,28 +423,12 @@ def pose_candidates_from_frame(
     ctr_ref = ctr_ref.reshape(2 * num_cams, 3)
     ok = ok.reshape(2 * num_cams)
 
-    def score_one(rot, ctr):
-        costs = jax.vmap(
-            _candidate_cost,
-            in_axes=(None, None, 0, 0, None, None, 0, 0, 0, 0, 0, 0, None),
-        )(
-            rot,
-            ctr,
-            intrinsics,
-            extrinsics,
-            radius_m,
-            arc_rad,
-            tail_px,
-            tail_valid,
-            tip_px,
-            tip_valid,
-            body_px,
-            body_valid,
-            body_cost,
+    detections = (tail_px, tail_valid, tip_px, tip_valid, body_px, body_valid)
+    score = jax.vmap(
+        lambda rot, ctr: _rig_cost(
+            rot, ctr, intrinsics, extrinsics, radius_m, arc_rad, detections, body_cost
         )
-        return jnp.sum(costs)
-
-    score = jax.vmap(score_one)(rot_ref, ctr_ref)
+    )(rot_ref, ctr_ref)
     ok = ok & jnp.isfinite(score)
     score = jnp.where(ok, score, jnp.inf)
     omega = jax.vmap(so3.log)(rot_ref)
@@ -552,17 +547,12 @@ def chord_pose_candidates(
 
     rots, ctrs = jax.vmap(pose_at)(psi)
 
-    def score_one(rot, ctr):
-        costs = jax.vmap(
-            _candidate_cost,
-            in_axes=(None, None, 0, 0, None, None, 0, 0, 0, 0, 0, 0, None),
-        )(
-            rot, ctr, intrinsics, extrinsics, radius_m, arc_rad, tail_px, tail_valid,
-            tip_px, tip_valid, body_px, body_valid, "sampson",
-        )  # fmt: skip
-        return jnp.sum(costs)
-
-    score = jax.vmap(score_one)(rots, ctrs)
+    detections = (tail_px, tail_valid, tip_px, tip_valid, body_px, body_valid)
+    score = jax.vmap(
+        lambda rot, ctr: _rig_cost(
+            rot, ctr, intrinsics, extrinsics, radius_m, arc_rad, detections, "sampson"
+        )
+    )(rots, ctrs)
     score = jnp.where(jnp.isfinite(score), score, jnp.inf)
     best = jnp.argmin(score)
     # The best other local minimum on the circular grid (else the best grid angle at
