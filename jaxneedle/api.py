@@ -351,6 +351,11 @@ def make_options(
 
 
 def _first_initialisable_frame(seq: Sequence) -> int:
+    return int(_initialisable_frames(seq)[0])
+
+
+def _initialisable_frames(seq: Sequence) -> np.ndarray:
+    """The frames the automatic start can begin from, in order (at least one)."""
     counts = (
         seq.tail_valid.astype(int) + seq.tip_valid.astype(int) + seq.body_valid.sum(axis=2)
     )  # (T, C)
@@ -366,7 +371,7 @@ def _first_initialisable_frame(seq: Sequence) -> int:
             "the tail and at least 5 points, or two cameras see the tail and the tip and "
             "a body point is seen (needed to initialise from the detections)"
         )
-    return int(frames[0])
+    return frames
 
 
 def _transport_back(prior: pf.Prior, actions: np.ndarray, upto: int) -> pf.Prior:
@@ -391,6 +396,8 @@ _prior_from_frames_jit = jax.jit(initialise.prior_from_frames)
 
 #: Frames used to sharpen the automatic initialisation (see initialise.prior_from_frames).
 DEFAULT_INIT_WINDOW = 10
+#: Usable frames the automatic start tries, in order, until one gives a candidate pose.
+START_ATTEMPTS = 8
 
 
 def initial_prior(
@@ -402,14 +409,17 @@ def initial_prior(
     if seq.init_pose is not None:
         std = jnp.asarray([pos_std] * 3 + [rot_std] * 3, DTYPE)
         return pf.prior_from_pose(jnp.asarray(seq.init_pose, DTYPE), std)
-    t0 = _first_initialisable_frame(seq)
-    prior, ok = _automatic_prior(seq, scene, frames, opts, t0, window)
-    if not bool(ok):
-        raise ValueError(
-            f"init_pose: could not reconstruct a needle pose from frame {t0}'s detections; "
-            "pass init_pose"
-        )
-    return prior
+    # The first usable frame whose detections give a candidate pose (an ellipse fit can
+    # fail, a triangulated tail can lie behind a camera), trying up to START_ATTEMPTS.
+    tried = _initialisable_frames(seq)[:START_ATTEMPTS]
+    for t0 in tried:
+        prior, ok = _automatic_prior(seq, scene, frames, opts, int(t0), window)
+        if bool(ok):
+            return prior
+    raise ValueError(
+        "init_pose: could not reconstruct a needle pose from the detections of frames "
+        f"{', '.join(str(int(t)) for t in tried)} (the first usable ones); pass init_pose"
+    )
 
 
 def _automatic_prior(

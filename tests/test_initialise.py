@@ -255,3 +255,34 @@ def test_a_camera_without_a_fit_takes_the_chord_candidates(monkeypatch):
     best = np.asarray(prior.means)[int(np.argmax(np.asarray(prior.weights)))]
     e = metrics.pose_errors(best[None].astype(np.float64), window.gt_pose[:1])
     assert e["rotation_deg"][0] > 30.0, e
+
+
+def test_the_start_moves_on_when_the_first_usable_frames_give_no_pose():
+    """Frames 0-2 pass the host's rule (tail and tip in both cameras, a body point) but
+    give no candidate: one body point per camera (no ellipse fit), and camera 1's tail
+    and tip at camera 0's pixels, so that the rays are parallel and nothing is
+    triangulated.  The start used to stop at frame 0 (``init_pose: could not
+    reconstruct ...``); it now tries the next usable frame, whose window reaches frame
+    3, and the track ends on the needle."""
+    from jaxneedle.geometry import circle_pose
+
+    seq = simulate("paper", motion="moving", num_frames=14, sigma_px=1.0, seed=3).sequence
+    tail, tip, body_valid = seq.tail.copy(), seq.tip.copy(), seq.body_valid.copy()
+    tail[:3, 1], tip[:3, 1] = tail[:3, 0], tip[:3, 0]
+    body_valid[:3, :, 1:] = False
+    seq = seq._replace(tail=tail, tip=tip, body_valid=body_valid)
+    _, ok = circle_pose.triangulate_point(
+        jnp.asarray(tail[0], jnp.float32),
+        jnp.ones(2, bool),
+        jnp.asarray(seq.intrinsics, jnp.float32),
+        jnp.asarray(seq.extrinsics, jnp.float32),
+    )
+    assert not bool(ok)  # the case is real: parallel rays
+    assert list(api._initialisable_frames(seq)[:4]) == [0, 1, 2, 3]
+    opts = api.make_options(2, "2pt+em", 256)
+    scene, frames = api.scene_from_sequence(seq), api.frames_from_sequence(seq)
+    _, ok0 = api._automatic_prior(seq, scene, frames, opts, 0, api.DEFAULT_INIT_WINDOW)
+    assert not bool(ok0)  # where the start used to stop
+    r = jn.track(seq, model="2pt+em", num_particles=256)
+    e = metrics.pose_errors(r.pose, seq.gt_pose)
+    assert e["position_mm"][-1] < 1.0 and e["rotation_deg"][-1] < 3.0, e

@@ -466,9 +466,10 @@ def triangulate_point(
     rhs = jnp.einsum("c,cij,cj->i", w, proj, origin)
     adj = jnp.stack([jnp.cross(a[1], a[2]), jnp.cross(a[2], a[0]), jnp.cross(a[0], a[1])], 1)
     det = a[0] @ jnp.cross(a[1], a[2])
-    # Two rays at an angle t give det = 2 sin(t)^2: below 1e-8 (t under 0.004 deg) the
-    # depth is not determined.
-    ok = (jnp.sum(w) >= 2.0) & (jnp.abs(det) > 1e-8)
+    # Two rays at an angle t give det = 2 sin(t)^2 (the paper rig: 0.02).  Parallel rays
+    # give float32 round-off, up to 2e-6 seen: below 1e-5 (t under 0.13 deg) the depth
+    # counts as not determined.
+    ok = (jnp.sum(w) >= 2.0) & (jnp.abs(det) > 1e-5)
     point = (adj @ rhs) / jnp.where(ok, det, 1.0)
     depth = jnp.einsum("cij,j->ci", r_ext, point) + t_ext  # (C, 3)
     ok = ok & jnp.all(jnp.where(valid, depth[:, 2] > camera.MIN_DEPTH_M, True))
