@@ -222,7 +222,7 @@ def test_a_stereo_start_needs_no_ellipse_fit():
 def test_a_camera_without_a_fit_takes_the_chord_candidates(monkeypatch):
     """30 % of the detections dropped (seed 0): in the start window only one camera of one
     frame has five points, and its ellipse's candidates are 94 and 169 deg off; the
-    start followed the better one and the track stayed 75-92 deg off for all 20 frames.
+    start followed the better one (``robust``, N = 500: 75-92 deg off in all 20 frames).
     With the triangulated chord's candidates in the slots of the cameras without a fit,
     the heaviest component is the needle (measured: 0.09 mm, 1.2 deg); without them
     (patched out here) it is not."""
