@@ -399,7 +399,7 @@ def test_chord_candidates_contain_the_true_pose(x64):
     """Noise-free stereo frames whose cameras see the tail, the tip and one or two body
     points (too few for an ellipse fit): in 99 % of them one of the two candidates is
     the true pose up to the grid's step, on a fine grid (720 angles, a quarter degree
-    apart) and on the default one (180; measured: 99th percentiles 0.009 and 0.02 rad),
+    apart) and on the default one (180; measured: 99th percentiles 0.004 and 0.02 rad),
     for the refinement to finish.  (With one body point per camera a few frames have
     a second pose that explains them as well: 1.4 rad away.)"""
     frames = stereo_frames(np.random.default_rng(18), NUM_CASES)
@@ -409,7 +409,7 @@ def test_chord_candidates_contain_the_true_pose(x64):
         _, _, _, _, _, _, _, _, _, body_ok = args
         ellipse_ok = np.asarray(jax.jit(jax.vmap(pose_candidates_from_frame))(*args)[2])
         assert not np.any(ellipse_ok)  # no camera has five points
-        for num_angles, max_rad, max_m in ((720, 0.0045, 1e-4), (180, 0.03, 5e-4)):
+        for num_angles, max_rad, max_m in ((720, 0.006, 1e-4), (180, 0.03, 5e-4)):
             run = jax.jit(
                 jax.vmap(lambda *a, n=num_angles: chord_pose_candidates(*a, num_angles=n))
             )

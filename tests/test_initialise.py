@@ -206,7 +206,7 @@ def test_a_stereo_start_needs_no_ellipse_fit():
     """Two body points per camera (four points: no camera can fit an ellipse).  Such a
     sequence had no frame to start from (``init_pose: ... no frame``); the tail and tip
     triangulated from the two cameras now give the start (``chord_pose_candidates``), and
-    the track ends on the needle (measured: 0.33 mm, 0.92 deg).  One camera alone still
+    the track ends on the needle (measured: 0.46 mm, 0.69 deg).  One camera alone still
     cannot start, and says so."""
     sim = simulate(scene="paper", motion="moving", num_frames=16, sigma_px=1.0, seed=2, num_body=2)
     seq = sim.sequence
