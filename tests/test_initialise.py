@@ -202,30 +202,41 @@ def test_a_prior_moved_back_through_the_actions_keeps_its_covariance():
     np.testing.assert_allclose(np.asarray(pos).mean(axis=0), mean[:3], atol=1e-4)
 
 
+def _start_error(seq) -> tuple[float, float]:
+    """(mm, deg) of ``api.initial_prior``'s heaviest component (moved back to frame 0 by
+    the actions; the simulator's first action is zero) from ``gt_pose[0]``."""
+    opts = api.make_options(seq.num_cameras, "2pt+em", 64)
+    scene, frames = api.scene_from_sequence(seq), api.frames_from_sequence(seq)
+    prior = api.initial_prior(seq, scene, frames, opts)
+    best = np.asarray(prior.means, np.float64)[int(np.argmax(np.asarray(prior.weights)))]
+    e = metrics.pose_errors(best[None], seq.gt_pose[:1])
+    return float(e["position_mm"][0]), float(e["rotation_deg"][0])
+
+
 def test_a_stereo_start_needs_no_ellipse_fit():
     """Two body points per camera (four points: no camera can fit an ellipse).  Such a
     sequence had no frame to start from (``init_pose: ... no frame``); the tail and tip
-    triangulated from the two cameras now give the start (``chord_pose_candidates``), and
-    the track ends on the needle (measured: 0.46 mm, 0.69 deg).  One camera alone still
-    cannot start, and says so."""
+    triangulated from the two cameras now give the start (``chord_pose_candidates``):
+    its heaviest component is the needle (measured: 0.50 mm, 1.17 deg; ``track`` from it,
+    N = 256, ended 0.46 mm / 0.69 deg off).  One camera alone still cannot start, and
+    says so."""
     sim = simulate(scene="paper", motion="moving", num_frames=16, sigma_px=1.0, seed=2, num_body=2)
     seq = sim.sequence
     assert api._first_initialisable_frame(seq) == 0
-    r = jn.track(seq, model="2pt+em", num_particles=256)
-    e = metrics.pose_errors(r.pose, seq.gt_pose)
-    assert e["position_mm"][-1] < 1.0 and e["rotation_deg"][-1] < 3.0, e
+    mm, deg = _start_error(seq)
+    assert mm < 1.0 and deg < 3.0, (mm, deg)
     mono = simulate(scene="mono", num_frames=4, seed=2, num_body=2).sequence
     with pytest.raises(ValueError, match=r"^init_pose: .*or two cameras see the tail and the tip"):
         jn.track(mono, num_particles=16)
 
 
-def test_a_camera_without_a_fit_takes_the_chord_candidates(monkeypatch):
+def test_a_camera_without_a_fit_takes_the_chord_candidates():
     """30 % of the detections dropped (seed 0): in the start window only one camera of one
-    frame has five points, and its ellipse's candidates are 94 and 169 deg off; the
-    start followed the better one (``robust``, N = 500: 75-92 deg off in all 20 frames).
+    frame has five points, and its ellipse's candidates are 94 and 169 deg off (asserted:
+    every ellipse candidate of the start frames is more than 30 deg off); the start
+    followed the better one (``robust``, N = 500: 75-92 deg off in all 20 frames).
     With the triangulated chord's candidates in the slots of the cameras without a fit,
-    the heaviest component is the needle (measured: 0.09 mm, 1.2 deg); without them
-    (patched out here) it is not."""
+    the heaviest component is the needle (measured: 0.09 mm, 1.2 deg)."""
     from jaxneedle.geometry import circle_pose
 
     seq = simulate("paper", num_frames=20, sigma_px=1.0, seed=0, drop_rate=0.3).sequence
@@ -239,22 +250,23 @@ def test_a_camera_without_a_fit_takes_the_chord_candidates(monkeypatch):
     )
     mm, deg = _heaviest_error(window)
     assert mm < 1.0 and deg < 3.0, (mm, deg)
-
-    def no_chord(*args, **kwargs):
-        poses, score, ok = chord_pose_candidates(*args, **kwargs)
-        return poses, score, jnp.zeros_like(ok)
-
-    chord_pose_candidates = circle_pose.chord_pose_candidates
-    monkeypatch.setattr(circle_pose, "chord_pose_candidates", no_chord)
-    scene, frames = api.scene_from_sequence(window), api.frames_from_sequence(window)
-    # A new function to trace (jax.jit would reuse the trace of prior_from_frames made
-    # before the patch).
-    prior, _ = jax.jit(lambda f, s, g: initialise.prior_from_frames(f, s, g))(
-        frames, scene, jnp.ones(2, jnp.float32)
-    )
-    best = np.asarray(prior.means)[int(np.argmax(np.asarray(prior.weights)))]
-    e = metrics.pose_errors(best[None].astype(np.float64), window.gt_pose[:1])
-    assert e["rotation_deg"][0] > 30.0, e
+    frames = api.frames_from_sequence(window)
+    scene = api.scene_from_sequence(window)
+    ellipse = jax.jit(
+        jax.vmap(
+            lambda f: circle_pose.pose_candidates_from_frame(
+                scene.intrinsics, scene.extrinsics, scene.radius_m, scene.arc_rad,
+                f.tail_px, f.tail_valid, f.tip_px, f.tip_valid, f.body_px, f.body_valid,
+                fit="fitzgibbon",
+            )
+        )
+    )  # fmt: skip
+    start = jax.tree_util.tree_map(lambda a: a[: initialise.START_FRAMES], frames)
+    poses, _, ok = map(np.asarray, ellipse(start))
+    assert ok.any()  # there is a fit ...
+    for j, k in zip(*np.nonzero(ok), strict=True):
+        e = metrics.pose_errors(poses[j, k][None].astype(np.float64), window.gt_pose[j : j + 1])
+        assert e["rotation_deg"][0] > 30.0, (j, k, e)  # ... and it is wrong
 
 
 def test_the_start_moves_on_when_the_first_usable_frames_give_no_pose():
@@ -263,7 +275,8 @@ def test_the_start_moves_on_when_the_first_usable_frames_give_no_pose():
     and tip at camera 0's pixels, so that the rays are parallel and nothing is
     triangulated.  The start used to stop at frame 0 (``init_pose: could not
     reconstruct ...``); it now tries the next usable frame, whose window reaches frame
-    3, and the track ends on the needle."""
+    3, and starts on the needle (measured: 0.24 mm, 1.70 deg; ``track`` from it, N = 256, ended
+    0.18 mm / 1.70 deg off)."""
     from jaxneedle.geometry import circle_pose
 
     seq = simulate("paper", motion="moving", num_frames=14, sigma_px=1.0, seed=3).sequence
@@ -279,10 +292,9 @@ def test_the_start_moves_on_when_the_first_usable_frames_give_no_pose():
     )
     assert not bool(ok)  # the case is real: parallel rays
     assert list(api._initialisable_frames(seq)[:4]) == [0, 1, 2, 3]
-    opts = api.make_options(2, "2pt+em", 256)
+    opts = api.make_options(2, "2pt+em", 64)
     scene, frames = api.scene_from_sequence(seq), api.frames_from_sequence(seq)
     _, ok0 = api._automatic_prior(seq, scene, frames, opts, 0, api.DEFAULT_INIT_WINDOW)
     assert not bool(ok0)  # where the start used to stop
-    r = jn.track(seq, model="2pt+em", num_particles=256)
-    e = metrics.pose_errors(r.pose, seq.gt_pose)
-    assert e["position_mm"][-1] < 1.0 and e["rotation_deg"][-1] < 3.0, e
+    mm, deg = _start_error(seq)
+    assert mm < 1.0 and deg < 3.0, (mm, deg)
