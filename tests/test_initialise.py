@@ -94,8 +94,13 @@ def _heaviest_error(seq, **kwargs):
     sigma = jnp.ones((seq.num_cameras,), jnp.float32)
     prior, ok = _prior_jit(frames, scene, sigma, **kwargs)
     assert bool(ok)
-    best = np.asarray(prior.means)[int(np.argmax(np.asarray(prior.weights)))]
-    e = metrics.pose_errors(best[None].astype(np.float64), seq.gt_pose[:1])
+    return _heaviest_component_error(prior, seq.gt_pose[0])
+
+
+def _heaviest_component_error(prior, pose) -> tuple[float, float]:
+    """(mm, deg) of a prior's heaviest component from ``pose``."""
+    best = np.asarray(prior.means, np.float64)[int(np.argmax(np.asarray(prior.weights)))]
+    e = metrics.pose_errors(best[None], np.asarray(pose)[None])
     return float(e["position_mm"][0]), float(e["rotation_deg"][0])
 
 
@@ -207,10 +212,7 @@ def _start_error(seq) -> tuple[float, float]:
     the actions; the simulator's first action is zero) from ``gt_pose[0]``."""
     opts = api.make_options(seq.num_cameras, "2pt+em", 64)
     scene, frames = api.scene_from_sequence(seq), api.frames_from_sequence(seq)
-    prior = api.initial_prior(seq, scene, frames, opts)
-    best = np.asarray(prior.means, np.float64)[int(np.argmax(np.asarray(prior.weights)))]
-    e = metrics.pose_errors(best[None], seq.gt_pose[:1])
-    return float(e["position_mm"][0]), float(e["rotation_deg"][0])
+    return _heaviest_component_error(api.initial_prior(seq, scene, frames, opts), seq.gt_pose[0])
 
 
 def test_a_stereo_start_needs_no_ellipse_fit():

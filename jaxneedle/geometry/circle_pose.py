@@ -27,7 +27,12 @@ from jaxneedle.geometry.conic import (
     circle_conic_normalized,
     sampson_distance_normalized,
 )
-from jaxneedle.geometry.ellipse_fit import STATUS_OK, fit_ellipse_direct, fit_ellipse_fitzgibbon
+from jaxneedle.geometry.ellipse_fit import (
+    STATUS_OK,
+    adjugate_and_det,
+    fit_ellipse_direct,
+    fit_ellipse_fitzgibbon,
+)
 from jaxneedle.needle import needle_points
 
 
@@ -464,8 +469,7 @@ def triangulate_point(
     proj = jnp.eye(3, dtype=dtype) - d[:, :, None] * d[:, None, :]  # (C, 3, 3)
     a = jnp.einsum("c,cij->ij", w, proj)
     rhs = jnp.einsum("c,cij,cj->i", w, proj, origin)
-    adj = jnp.stack([jnp.cross(a[1], a[2]), jnp.cross(a[2], a[0]), jnp.cross(a[0], a[1])], 1)
-    det = a[0] @ jnp.cross(a[1], a[2])
+    adj, det = adjugate_and_det(a)
     # Two rays at an angle t give det = 2 sin(t)^2 (the paper rig: 0.02).  Parallel rays
     # give float32 round-off, up to 2e-6 seen: below 1e-5 (t under 0.13 deg) the depth
     # counts as not determined.

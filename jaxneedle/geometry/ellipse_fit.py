@@ -253,7 +253,7 @@ def fit_ellipse_direct(px: Array, valid: Array, constant_at: str = "centroid") -
     return _finish(conic_n, mean, scale, px, weight, ~well_posed)
 
 
-def _adjugate_and_det(m: Array) -> tuple[Array, Array]:
+def adjugate_and_det(m: Array) -> tuple[Array, Array]:
     """Adjugate and determinant of a 3x3 matrix in closed form (no LU, cheap to compile)."""
     cof = jnp.stack(
         [
@@ -323,7 +323,7 @@ def fit_ellipse_fitzgibbon(px: Array, valid: Array) -> EllipseFit:
     s2 = wd1.T @ d2 / count_safe
     s3 = (weight[:, None] * d2).T @ d2 / count_safe
     # S3 is the (normalised) scatter of (x, y, 1): singular iff the points are collinear.
-    adj_s3, det_s3 = _adjugate_and_det(s3)
+    adj_s3, det_s3 = adjugate_and_det(s3)
     ok_s3 = det_s3 > 1e3 * eps
     t_mat = -(adj_s3 @ s2.T) / jnp.where(ok_s3, det_s3, 1.0)  # (3, 3): linear part = T a
     m_mat = s1 + s2 @ t_mat
@@ -336,7 +336,7 @@ def fit_ellipse_fitzgibbon(px: Array, valid: Array) -> EllipseFit:
     n_mat = jnp.stack([0.5 * m_mat[2], -m_mat[1], 0.5 * m_mat[0]])
     t1 = jnp.trace(n_mat)
     t2 = 0.5 * (t1 * t1 - jnp.trace(n_mat @ n_mat))
-    t3 = _adjugate_and_det(n_mat)[1]
+    t3 = adjugate_and_det(n_mat)[1]
     lam = _largest_real_root(t1, t2, t3)
     pencil = m_mat - lam * c1
     crosses = jnp.stack(
