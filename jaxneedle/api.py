@@ -9,6 +9,7 @@ fixed-size chunks of frames, so sequences of different lengths reuse the executa
 from __future__ import annotations
 
 import contextlib
+import functools
 import math
 import os
 import time
@@ -1259,7 +1260,6 @@ def frame_log_likelihood(
         of the wrong shape or out of range (the ranges of ``check_obs_params`` and
         ``pixel_sigma``, checked where the values are concrete, not traced).
     """
-    from jaxneedle.geometry import so3
 
     model = presets.get_model(model)
     if not isinstance(frame, Frame):
@@ -1303,5 +1303,16 @@ def frame_log_likelihood(
     else:  # a check only: the caller's params (and dtypes) are used
         traced = any(isinstance(x, jax.core.Tracer) for x in jax.tree_util.tree_leaves(params))
         check_obs_params(params, num_cameras, values=not traced)
+    return _frame_log_likelihood(model, pose, frame, scene, params)
+
+
+@functools.partial(jax.jit, static_argnames="model")
+def _frame_log_likelihood(model, pose, frame, scene, params):
+    """The computation of ``frame_log_likelihood``, after its host-side checks: compiled
+    once per model, shapes and dtypes, so an eager call (or ``jax.grad`` of one) runs one
+    program instead of dispatching every operation (2pt+ep: 15.5 s for the first eager
+    call, then 0.1-0.2 s per call and 0.7 s per gradient, before)."""
+    from jaxneedle.geometry import so3
+
     feats = presets.prepare(model, frame, scene, params)
     return presets.log_likelihood(model, pose[:3], so3.exp(pose[3:]), frame, feats, scene, params)

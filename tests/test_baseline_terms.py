@@ -224,7 +224,7 @@ def test_ep_features_stay_finite_for_a_wild_fit_on_clean_data():
     seq = jn.simulate(scene="paper", motion="moving", num_frames=7, seed=2).sequence
     frame = jn.frame_at(jn.frames_from_sequence(seq), 6)
     params = api.make_options(seq.num_cameras, "2pt+ep", 100).params.obs
-    feats = ep.prepare_ep(frame, params)
+    feats = jax.jit(ep.prepare_ep)(frame, params)
     assert float(feats.params[1, 2]) > 1000.0  # the wild fit
     assert int(feats.status[1]) == 0
     if not bool(feats.ok[1]):  # switched off: the fallback whitening, diag(1 / ep_std)

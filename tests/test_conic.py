@@ -512,10 +512,11 @@ def test_arc_distance_for_needles_seen_nearly_edge_on(x64):
     K = np.array([[221.7, 0, 127.5], [0, 221.7, 127.5], [0, 0, 1]])
     r, arc = 5.4e-3, PI
     phis = np.linspace(0, arc, 40001)
-    errors = []
-    while len(errors) < 100:
+    quat_to_matrix = jax.jit(so3.matrix_from_quat)
+    cases, wants = [], []
+    while len(cases) < 100:
         q = rng.normal(size=4)
-        R = np.asarray(so3.matrix_from_quat(jnp.asarray(q / np.linalg.norm(q))))
+        R = np.asarray(quat_to_matrix(jnp.asarray(q / np.linalg.norm(q))))
         t = np.array([rng.uniform(-0.01, 0.01), rng.uniform(-0.01, 0.01), rng.uniform(0.04, 0.07)])
         if abs(R[:, 2] @ t / np.linalg.norm(t)) > 0.05:
             continue
@@ -523,10 +524,14 @@ def test_arc_distance_for_needles_seen_nearly_edge_on(x64):
         uv = P @ K.T
         uv = uv[:, :2] / uv[:, 2:]
         pts = uv[rng.integers(0, len(uv), 30)] + rng.normal(size=(30, 2)) * 2.0
-        got = np.asarray(conic.arc_distance_px(*map(jnp.asarray, (R, t, r, arc, K, pts))))
-        want = np.sqrt(((uv[None] - pts[:, None]) ** 2).sum(-1)).min(1)
-        errors.append(got - want)
-    errors = np.concatenate(errors)
+        cases.append((R, t, pts))
+        wants.append(np.sqrt(((uv[None] - pts[:, None]) ** 2).sum(-1)).min(1))
+    R, t, pts = (np.stack(c) for c in zip(*cases))
+    n = len(cases)
+    got = arc_distance_batch(
+        *map(jnp.asarray, (R, t, np.full(n, r), np.full(n, arc), np.broadcast_to(K, (n, 3, 3)), pts))
+    )
+    errors = (np.asarray(got) - np.stack(wants)).ravel()
     assert errors.min() > -1e-3  # the brute force's own resolution (40001 samples)
     assert errors.max() < 0.25, errors.max()
     assert np.mean(errors > 0.01) < 0.01

@@ -740,6 +740,48 @@ def test_frame_log_likelihood_takes_a_list_pose():
     assert np.isfinite(from_list) and from_list == from_array
 
 
+def test_frame_log_likelihood_compiles_once_per_model_and_shape():
+    """An eager call (or its ``jax.grad``) runs one compiled program, reused for other
+    poses, frames and noise values of the same shapes (before, every call dispatched each
+    operation on its own: 0.35 s per 2pt+em gradient), and gives the operation-by-operation
+    value to float32 round-off."""
+    sim = simulate(scene="paper", num_frames=3, seed=0)
+    scene = api.scene_from_sequence(sim.sequence)
+    frames = api.frames_from_sequence(sim.sequence)
+    cases = [
+        (jnp.asarray(sim.sequence.gt_pose[t]), api.frame_at(frames, t), s)
+        for t, s in ((0, 1.0), (1, 1.5), (2, 0.7))
+    ]
+    grad = jax.grad(jn.frame_log_likelihood)
+
+    def run(case):
+        pose, frame, sigma = case
+        return float(jn.frame_log_likelihood(pose, frame, scene, pixel_sigma=sigma)), np.asarray(
+            grad(pose, frame, scene, pixel_sigma=sigma)
+        )
+
+    first = run(cases[0])
+    programs = api._frame_log_likelihood._cache_size()  # the value's, on the fast path
+    assert programs >= 1
+    events = []
+
+    def listen(name, seconds, **kwargs):
+        if name == "/jax/core/compile/backend_compile_duration":
+            events.append(name)
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        later = [run(c) for c in cases[1:]]
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    assert events == [] and api._frame_log_likelihood._cache_size() == programs
+    with jax.disable_jit():
+        eager = [float(jn.frame_log_likelihood(p, f, scene, pixel_sigma=s)) for p, f, s in cases]
+    values = [first[0]] + [v for v, _ in later]
+    np.testing.assert_allclose(values, eager, rtol=1e-5)
+    assert all(np.all(np.isfinite(g)) and np.any(g != 0) for _, g in [first] + later)
+
+
 def test_frame_log_likelihood_rejects_bad_input_with_the_field_named():
     """Shapes and counts that the per-particle code would silently mis-read (a pose of 5
     or 7 numbers gave -inf, the stacked frames a vmap error, an nccs frame without its
