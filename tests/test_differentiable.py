@@ -257,9 +257,12 @@ def _small_filter(num_frames=4, num_particles=64, sigma_px=1.0, seed=0):
 def test_log_marginal_likelihood_gradient_without_resampling_matches_fd():
     """Without resampling (ess_threshold 0) the estimate is a smooth function of the
     parameters for a fixed key (reparameterised motion noise), so its gradient must equal
-    central differences exactly; with resampling it must at least be finite, and the same
-    whether a missed point's slot holds the contract's 0 or NaN (a frame built by hand:
-    before ``presets.zero_invalid`` that made the score NaN in every parameter)."""
+    central differences exactly, and it is the same whether a missed point's slot holds
+    the contract's 0 or NaN (a frame built by hand: before ``presets.zero_invalid`` that
+    made the score NaN in every parameter).  With resampling the gradient must at least be
+    finite: ``test_learn_noise_recovers_sigma_on_a_small_case`` descends it (a NaN
+    gradient would leave its sigma NaN); compiling it here too took 41 s of this test's
+    70-140 s."""
     _, config, prior, frames, scene, params = _small_filter()
     body_valid = np.asarray(frames.body_valid).copy()
     body_valid[1, 0, 2] = False
@@ -276,23 +279,22 @@ def test_log_marginal_likelihood_gradient_without_resampling_matches_fd():
         )
         return log_marginal_likelihood(p, prior, fr, scene, cfg, key)
 
-    # One compiled program gives both the gradient and the values the differences use.
+    # One compiled program gives the gradient, the values the differences use and both
+    # frames' results (the frames an argument, never a constant: one signature).
     value_and_grad = jax.jit(jax.value_and_grad(functools.partial(lml, cfg=no_resample)))
 
     def f(th):
-        return value_and_grad(th)[0]
+        return value_and_grad(th, fr=frames)[0]
 
     theta = jnp.asarray([np.log(1.2), 0.0])
-    grad = np.asarray(value_and_grad(theta)[1])
+    grad = np.asarray(value_and_grad(theta, fr=frames)[1])
     h = 1e-5
     fd = np.array([(f(theta + h * e) - f(theta - h * e)) / (2 * h) for e in np.eye(2)])
     assert np.all(np.isfinite(grad))
     np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-6)
-    g_fn = jax.jit(jax.grad(functools.partial(lml, cfg=config)))
-    g_res = np.asarray(g_fn(theta, fr=frames))
-    assert np.all(np.isfinite(g_res))
-    g_nan = np.asarray(g_fn(theta, fr=jax.vmap(_nan_where_invalid)(frames)))
-    np.testing.assert_array_equal(g_nan, g_res)
+    value, grad_nan = value_and_grad(theta, fr=jax.vmap(_nan_where_invalid)(frames))
+    assert float(value) == float(f(theta))
+    np.testing.assert_array_equal(np.asarray(grad_nan), grad)
 
 
 # --------------------------------------------------------------------------- refinement
