@@ -19,15 +19,25 @@ def _arc_points(t):
     return np.stack([128.0 + c * x - s * y, 120.0 + s * x + c * y], axis=-1)
 
 
+@jax.jit
+def _fit_vector(pts):
+    fit = ellipse_fit.fit_ellipse_direct(pts, jnp.ones(pts.shape[0], bool))
+    return ep._as_vector(fit.ellipse)
+
+
 def _fit_np_vector(pts):
-    fit = ellipse_fit.fit_ellipse_direct(jnp.asarray(pts), jnp.ones(len(pts), bool))
-    return np.asarray(ep._as_vector(fit.ellipse))
+    return np.asarray(_fit_vector(jnp.asarray(pts)))
+
+
+# Compiled once per shape: called eagerly, the Jacobian's operations were dispatched one
+# by one (13-17 s per test).
+_fit_covariance = jax.jit(ep.fit_covariance)
 
 
 def test_fit_covariance_is_sigma_squared_j_jt_with_a_finite_difference_jacobian(x64):
     pts = _arc_points(np.linspace(0.2, 2.4, 5))
     cov = np.asarray(
-        ep.fit_covariance(jnp.asarray(pts), jnp.ones(5, bool), jnp.asarray(0.7), jnp.zeros(5))
+        _fit_covariance(jnp.asarray(pts), jnp.ones(5, bool), jnp.asarray(0.7), jnp.zeros(5))
     )
     jac = np.empty((5, 10))
     h = 1e-5
@@ -45,10 +55,8 @@ def test_invalid_points_do_not_enter_the_covariance(x64):
     valid = jnp.asarray([True] * 5 + [False])
     garbage = pts.copy()
     garbage[5] = (1e4, -3e3)
-    got = ep.fit_covariance(jnp.asarray(garbage), valid, jnp.asarray(1.0), jnp.zeros(5))
-    want = ep.fit_covariance(
-        jnp.asarray(pts[:5]), jnp.ones(5, bool), jnp.asarray(1.0), jnp.zeros(5)
-    )
+    got = _fit_covariance(jnp.asarray(garbage), valid, jnp.asarray(1.0), jnp.zeros(5))
+    want = _fit_covariance(jnp.asarray(pts[:5]), jnp.ones(5, bool), jnp.asarray(1.0), jnp.zeros(5))
     np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-9)
 
 
@@ -88,8 +96,8 @@ def test_whitened_fit_error_is_chi_squared_with_five_dof(x64):
     # The unwhitened errors are far larger than any fixed few-pixel std would allow for
     # a short arc: the covariance carries the arc's geometry.
     short = _arc_points(np.linspace(0.2, 1.0, 5))
-    cov_short = ep.fit_covariance(jnp.asarray(short), jnp.ones(5, bool), 1.0, jnp.zeros(5))
-    cov_long = ep.fit_covariance(jnp.asarray(truth), jnp.ones(5, bool), 1.0, jnp.zeros(5))
+    cov_short = _fit_covariance(jnp.asarray(short), jnp.ones(5, bool), 1.0, jnp.zeros(5))
+    cov_long = _fit_covariance(jnp.asarray(truth), jnp.ones(5, bool), 1.0, jnp.zeros(5))
     assert float(cov_short[2, 2]) > 10.0 * float(cov_long[2, 2])
 
 

@@ -526,11 +526,10 @@ def test_arc_distance_for_needles_seen_nearly_edge_on(x64):
         pts = uv[rng.integers(0, len(uv), 30)] + rng.normal(size=(30, 2)) * 2.0
         cases.append((R, t, pts))
         wants.append(np.sqrt(((uv[None] - pts[:, None]) ** 2).sum(-1)).min(1))
-    R, t, pts = (np.stack(c) for c in zip(*cases))
+    R, t, pts = (np.stack(c) for c in zip(*cases, strict=True))
     n = len(cases)
-    got = arc_distance_batch(
-        *map(jnp.asarray, (R, t, np.full(n, r), np.full(n, arc), np.broadcast_to(K, (n, 3, 3)), pts))
-    )
+    Ks = np.broadcast_to(K, (n, 3, 3))
+    got = arc_distance_batch(*map(jnp.asarray, (R, t, np.full(n, r), np.full(n, arc), Ks, pts)))
     errors = (np.asarray(got) - np.stack(wants)).ravel()
     assert errors.min() > -1e-3  # the brute force's own resolution (40001 samples)
     assert errors.max() < 0.25, errors.max()
