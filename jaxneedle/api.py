@@ -1260,7 +1260,6 @@ def frame_log_likelihood(
         of the wrong shape or out of range (the ranges of ``check_obs_params`` and
         ``pixel_sigma``, checked where the values are concrete, not traced).
     """
-
     model = presets.get_model(model)
     if not isinstance(frame, Frame):
         raise ValueError(
