@@ -263,7 +263,7 @@ def test_resampling_cdf_matches_float64_cumsum():
     for n in (1, 2, 7, 1000, 20000):
         w = rng.exponential(size=n) * (rng.random(n) < 0.7)
         w[0] += 1e-3  # a positive total
-        got = np.asarray(resampling.cdf(jnp.asarray(w, jnp.float32)), np.float64)
+        got = np.asarray(jax.jit(resampling.cdf)(jnp.asarray(w, jnp.float32)), np.float64)
         ref = np.cumsum(w.astype(np.float32).astype(np.float64))
         ref /= ref[-1]
         assert got[-1] == 1.0

@@ -27,7 +27,7 @@ def test_offspring_counts_unbiased(name):
     w /= w.sum()
     fn = resampling.get_resampler(name)
     keys = jax.random.split(jax.random.key(1), seeds)
-    idx = np.asarray(jax.vmap(lambda k: fn(k, jnp.asarray(logw)))(keys))
+    idx = np.asarray(jax.jit(jax.vmap(lambda k: fn(k, jnp.asarray(logw))))(keys))
     counts = np.stack([np.bincount(row, minlength=n) for row in idx])
     mean = counts.mean(axis=0)
     # Per-draw count variance is at most N w (1 - N w) + 1/4 for these schemes; use the
@@ -38,7 +38,7 @@ def test_offspring_counts_unbiased(name):
 
 @pytest.mark.parametrize("name", ["stratified", "systematic"])
 def test_resampling_edge_cases(name):
-    fn = resampling.get_resampler(name)
+    fn = jax.jit(resampling.get_resampler(name))  # one program, not one per operation
     key = jax.random.key(0)
     n = 1000
     # All weight on one particle.
@@ -617,8 +617,10 @@ def test_nan_empty_and_outlier_frames_stay_finite():
     body = seq.body.copy()
     body[6, :, 1] = np.inf
     seq = seq._replace(tail=tail, body=body)
+    # N = 200 (and the default 64-frame chunk) as tests/test_reliability.py's runs of
+    # these models: the three compiled chunks are shared through the suite's cache.
     for model in ("2pt+em", "robust", "1pt+ep"):
-        r = jn.track(seq, model=model, num_particles=300)
+        r = jn.track(seq, model=model, num_particles=200)
         assert np.all(np.isfinite(r.pose)), model
         assert np.all(np.isfinite(r.pose_cov)), model
         assert np.all(r.status[10:14] & pf.STATUS_NO_DETECTIONS)
@@ -641,7 +643,7 @@ def test_weight_collapse_rejected_without_nan():
     # log-likelihood is NaN, i.e. the update carries no usable weight.
     frame = frame._replace(tail_px=frame.tail_px.at[0, 0].set(jnp.nan))
     bad_params = opts.params
-    new, info = pf.step(state, frame, scene, bad_params, opts.config)
+    new, info = api._step(state, frame, scene, bad_params, opts.config)  # compiled, as run
     assert int(info.status) & pf.STATUS_WEIGHT_COLLAPSE
     assert np.all(np.isfinite(np.asarray(info.pose)))
     assert np.all(np.isfinite(np.asarray(new.log_weight)))

@@ -37,6 +37,10 @@ T = 60
 JUMP = 20
 CHUNK = 64
 BIG_JUMP = (4e-3, 0.0, 0.0, 0.0, 0.0, 0.5)
+# The tests that run the robust online step (``_step`` below, and the online Tracker):
+# one test worker runs them all, so its compile (about 50 s) happens once
+# (``--dist loadgroup``, pyproject.toml).
+ONLINE_STEP = pytest.mark.xdist_group("robust-online-step")
 
 FAULTS = {
     "missing": Faults(missing_frames=((15, 22), (40, 43))),
@@ -256,7 +260,7 @@ def test_reference_of_the_ep_models_is_their_zero_residual_peak(model):
     m = pf.presets.get_model(model)
     assert pf.has_reference(m)
     ref = np.asarray(_ref_batched(frames, scene, obs, m), np.float64)
-    feats = jax.vmap(lambda f: pf.ep.prepare_ep(f, obs))(frames)
+    feats = jax.jit(jax.vmap(lambda f: pf.ep.prepare_ep(f, obs)))(frames)  # one program
     assert np.all(np.asarray(feats.ok))  # both cameras' fits weighed in every frame
 
     def ll(poses):
@@ -393,6 +397,7 @@ def test_keypoint_test_matches_a_float64_reference(step_setup):
     assert checked >= 140 and min(seen.values()) >= 20, seen
 
 
+@ONLINE_STEP
 def test_keypoint_flag_in_one_robust_step(step_setup):
     """Tail and tip moved in both cameras: flagged (and inconsistent); the tail moved in
     one camera only (an ordinary outlier): not flagged."""
@@ -531,7 +536,12 @@ def _state_around(pose, opts, std=1e-4, lost=0, seed=0):
 
 
 def _step(state, frame, scene, opts):
-    return api._step(state, frame, scene, opts.params, opts.config)
+    """One step through the online Tracker's compiled program (``api._online_step``), so
+    the tests here and the online tracker test below compile the robust step once (about
+    50 s); it donates its input state, so a copy goes in.  Returns (state, Estimate)."""
+    state = jax.tree_util.tree_map(lambda a: a.copy(), state)
+    new, packed = api._online_step(state, frame, scene, opts.params, opts.config)
+    return new, api._unpack_info(packed)
 
 
 def _check_state(state):
@@ -542,6 +552,7 @@ def _check_state(state):
     np.testing.assert_allclose(np.log(np.sum(np.exp(lw))), 0.0, atol=1e-4)
 
 
+@ONLINE_STEP
 def test_weight_collapse_from_a_nan_likelihood_is_rejected(step_setup):
     seq, opts, scene, frames = step_setup
     frame = api.frame_at(frames, 1)
@@ -565,6 +576,7 @@ def test_weight_collapse_from_a_nan_likelihood_is_rejected(step_setup):
     assert err["position_mm"][0] < 2.0
 
 
+@ONLINE_STEP
 def test_weight_collapse_of_an_impossible_cloud(step_setup):
     seq, opts, scene, frames = step_setup
     # Every particle behind the cameras that saw the needle: likelihood zero for all.
@@ -577,15 +589,19 @@ def test_weight_collapse_of_an_impossible_cloud(step_setup):
     assert np.all(np.isfinite(np.asarray(info.pose_cov)))
 
 
+@ONLINE_STEP
 def test_nan_log_weights_in_the_state_are_treated_as_uniform(step_setup):
     seq, opts, scene, frames = step_setup
     state = _state_around(seq.gt_pose[0], opts)
-    state = state._replace(log_weight=jnp.full((N,), jnp.nan))
+    # float32 as the state's own log-weights: a weakly typed array (``jnp.full`` of a
+    # Python float) would trace and compile the robust step a second time (about 50 s).
+    state = state._replace(log_weight=jnp.full((N,), jnp.nan, jnp.float32))
     new, info = _step(state, api.frame_at(frames, 1), scene, opts)
     _check_state(new)
     assert np.all(np.isfinite(np.asarray(info.pose)))
 
 
+@ONLINE_STEP
 def test_reinitialisation_reseeds_a_lost_cloud(step_setup):
     seq, opts, scene, frames = step_setup
     far = seq.gt_pose[0].copy()
@@ -698,6 +714,7 @@ def test_keypoint_reseed_keeps_only_particles_near_the_old_cloud(step_setup):
     np.testing.assert_array_equal(np.asarray(v.log_weight), np.asarray(u.log_weight))
 
 
+@ONLINE_STEP
 def test_reinitialisation_refuses_inexplicable_detections(step_setup):
     seq, opts, scene, frames = step_setup
     frame = api.frame_at(frames, 1)
@@ -778,6 +795,7 @@ def test_long_offline_run_keeps_unit_quaternions_and_flat_memory():
     assert rows[-1]["rss_mib"] - rows[0]["rss_mib"] < 64.0
 
 
+@ONLINE_STEP
 def test_online_tracker_matches_offline_and_keeps_unit_quaternions():
     sim = _sim(None, seed=8)
     seq = sim.sequence
