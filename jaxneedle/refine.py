@@ -27,6 +27,7 @@ negative log posterior (else the starting pose is returned).
 
 from __future__ import annotations
 
+import functools
 import time
 
 import jax
@@ -147,10 +148,16 @@ def negative_log_posterior_frame(
     pixel_sigma=1.0,
 ) -> Array:
     """``-log p(o | pose) + 0.5 |L^-1 (pose ⊖ prior_mean)|^2`` (prior term only with both
-    ``prior_mean`` and ``prior_cov``)."""
+    ``prior_mean`` and ``prior_cov``).  Jittable and differentiable; called eagerly it
+    runs one compiled program per model, shapes and dtypes."""
     model = presets.get_model(model)
     pose = jnp.asarray(pose)
     params = _params(params, scene, pose.dtype, pixel_sigma)
+    return _negative_log_posterior_frame(model, pose, frame, scene, params, prior_mean, prior_cov)
+
+
+@functools.partial(jax.jit, static_argnames="model")
+def _negative_log_posterior_frame(model, pose, frame, scene, params, prior_mean, prior_cov):
     feats = presets.prepare(model, frame, scene, params)
     position, rotation = pose[:3], so3.exp(pose[3:])
     nlp = -_frame_ll(position, rotation, frame, feats, scene, model, params)
@@ -202,6 +209,17 @@ def refine_frame(
     steps = _check_optimizer(optimizer, steps)
     pose = jnp.asarray(pose)
     params = _params(params, scene, pose.dtype, pixel_sigma)
+    return _refine_frame(
+        model, steps, optimizer, pose, frame, scene, params, prior_mean, prior_cov, learning_rate
+    )
+
+
+@functools.partial(jax.jit, static_argnames=("model", "steps", "optimizer"))
+def _refine_frame(
+    model, steps, optimizer, pose, frame, scene, params, prior_mean, prior_cov, learning_rate
+):
+    """``refine_frame`` after its host-side checks, compiled once per model, step count,
+    optimiser, shapes and dtypes (inlined under a caller's own ``jit`` or ``vmap``)."""
     chol = _scale_factor(prior_cov, pose.dtype)
     mean = pose if prior_mean is None else jnp.asarray(prior_mean, pose.dtype)
     feats = presets.prepare(model, frame, scene, params)
@@ -294,9 +312,41 @@ def refine_window(
     model = presets.get_model(model)
     steps = _check_optimizer(optimizer, steps)
     poses = jnp.asarray(poses)
+    params = _params(params, scene, poses.dtype, pixel_sigma)
+    return _refine_window(
+        model,
+        steps,
+        optimizer,
+        poses,
+        frames,
+        scene,
+        params,
+        motion_std,
+        prior_cov,
+        prior_mean,
+        mask,
+        learning_rate,
+    )
+
+
+@functools.partial(jax.jit, static_argnames=("model", "steps", "optimizer"))
+def _refine_window(
+    model,
+    steps,
+    optimizer,
+    poses,
+    frames,
+    scene,
+    params,
+    motion_std,
+    prior_cov,
+    prior_mean,
+    mask,
+    learning_rate,
+):
+    """``refine_window`` after its host-side checks, compiled as ``_refine_frame``."""
     dtype = poses.dtype
     w_len = poses.shape[0]
-    params = _params(params, scene, dtype, pixel_sigma)
     if motion_std is None:
         motion_std = jnp.asarray(
             [api.DEFAULT_MOTION_STD[0]] * 3 + [api.DEFAULT_MOTION_STD[1]] * 3, dtype

@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 
 import jaxneedle as jn
-from jaxneedle import api, initialise
+from jaxneedle import api, initialise, refine
 from jaxneedle.learn import learn_noise, log_marginal_likelihood
 from jaxneedle.observations.params import default_obs_params
 from jaxneedle.refine import (
@@ -344,6 +344,55 @@ def test_refine_frame_lowers_negative_log_posterior():
         float(nlp_and_grad(jnp.asarray(ml), zero_cov)[0])
         <= float(nlp_and_grad(lm, zero_cov)[0]) + 1e-8
     )
+
+
+def test_eager_refine_frame_compiles_once_per_configuration():
+    """Called eagerly, ``refine_frame`` and ``negative_log_posterior_frame`` each run one
+    compiled program, reused for other starting poses, frames and priors of the same
+    shapes (before, every operation outside the optimiser's loop was dispatched on its
+    own, and the loop compiled on every call)."""
+    scene = _scene64()
+    params = default_obs_params(CFG.num_cameras, 1.0, dtype=jnp.float64)
+    rng = np.random.default_rng(5)
+    pose_true = np.asarray(CFG.nominal_pose)
+    cov = jnp.diag(jnp.asarray([2e-3**2] * 3 + [0.1**2] * 3))
+    cases = [
+        (
+            jnp.asarray(pose_true + rng.normal(0.0, [1e-3] * 3 + [0.03] * 3)),
+            make_frame(pose_true, rng),
+        )
+        for _ in range(3)
+    ]
+
+    def run(start, frame):
+        refined = refine_frame(start, frame, scene, "2pt+em", params, 8, prior_cov=cov)
+        before = negative_log_posterior_frame(start, frame, scene, "2pt+em", params, start, cov)
+        after = negative_log_posterior_frame(refined, frame, scene, "2pt+em", params, start, cov)
+        return float(before), float(after)
+
+    first = run(*cases[0])
+    programs = (
+        refine._refine_frame._cache_size(),
+        refine._negative_log_posterior_frame._cache_size(),
+    )
+    assert min(programs) >= 1  # (other tests of this worker may have added their own)
+    events = []
+
+    def listen(name, seconds, **kwargs):
+        if name == "/jax/core/compile/backend_compile_duration":
+            events.append(name)
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        later = [run(*c) for c in cases[1:]]
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    assert events == []
+    assert (
+        refine._refine_frame._cache_size(),
+        refine._negative_log_posterior_frame._cache_size(),
+    ) == programs
+    assert all(after < before for before, after in [first] + later)
 
 
 def _window_nlp_numpy(poses, frames, scene, params, motion_std, prior_mean, prior_cov):

@@ -37,10 +37,11 @@ T = 60
 JUMP = 20
 CHUNK = 64
 BIG_JUMP = (4e-3, 0.0, 0.0, 0.0, 0.0, 0.5)
-# The tests that run the robust online step (``_step`` below, and the online Tracker):
-# one test worker runs them all, so its compile (about 50 s) happens once
-# (``--dist loadgroup``, pyproject.toml).
-ONLINE_STEP = pytest.mark.xdist_group("robust-online-step")
+# One test worker runs the tests that share this module's compiled robust programs
+# (N = 200: the online step of ``_step`` below and the Tracker, about 50 s to compile;
+# the 64-frame chunk of ``_track``) and its module fixtures of filter runs, so each is
+# compiled and run once (``--dist loadgroup``, pyproject.toml).
+SHARED_RUNS = pytest.mark.xdist_group("reliability-robust-n200")
 
 FAULTS = {
     "missing": Faults(missing_frames=((15, 22), (40, 43))),
@@ -103,12 +104,14 @@ def fault_runs():
     return out
 
 
+@SHARED_RUNS
 @pytest.mark.parametrize("name", sorted(FAULTS))
 def test_faults_never_produce_nan(fault_runs, name):
     _, r = fault_runs[name]
     _assert_finite_result(r)
 
 
+@SHARED_RUNS
 def test_missing_frames_are_prediction_only_and_widen_the_covariance(fault_runs):
     sim, r = fault_runs["missing"]
     missing = np.zeros(T, bool)
@@ -128,6 +131,7 @@ def test_missing_frames_are_prediction_only_and_widen_the_covariance(fault_runs)
     assert _recovery_frames(err, 22) <= 5
 
 
+@SHARED_RUNS
 def test_outliers_are_absorbed_by_the_robust_model(fault_runs):
     sim, r = fault_runs["outliers"]
     err = pose_errors(r.pose, sim.sequence.gt_pose)
@@ -135,6 +139,7 @@ def test_outliers_are_absorbed_by_the_robust_model(fault_runs):
     assert np.median(err["rotation_deg"][10:]) < 5.0
 
 
+@SHARED_RUNS
 def test_swap_and_bias_stay_on_track(fault_runs):
     for name in ("swap", "bias"):
         sim, r = fault_runs[name]
@@ -397,7 +402,7 @@ def test_keypoint_test_matches_a_float64_reference(step_setup):
     assert checked >= 140 and min(seen.values()) >= 20, seen
 
 
-@ONLINE_STEP
+@SHARED_RUNS
 def test_keypoint_flag_in_one_robust_step(step_setup):
     """Tail and tip moved in both cameras: flagged (and inconsistent); the tail moved in
     one camera only (an ordinary outlier): not flagged."""
@@ -437,6 +442,7 @@ def test_keypoint_flag_in_one_robust_step(step_setup):
     assert tracker._opts.config == shift_off
 
 
+@SHARED_RUNS
 def test_small_regrasp_is_recovered_and_a_tail_tip_swap_is_flagged(fault_runs):
     """The simulator's default jump (1.5 mm, 0.25 rad): the robust mixture explained the
     moved tip as an outlier and stayed about 2-3 mm and 13-20 deg off, unflagged, before
@@ -481,6 +487,7 @@ def jump_runs():
     }
 
 
+@SHARED_RUNS
 def test_jump_is_flagged_and_recovered_by_reinitialisation(jump_runs):
     sim, runs = jump_runs
     r = runs[("robust", 3)]
@@ -499,6 +506,7 @@ def test_jump_is_flagged_and_recovered_by_reinitialisation(jump_runs):
     assert np.median(err["rotation_deg"][-10:]) < 6.0
 
 
+@SHARED_RUNS
 def test_without_reinitialisation_the_jump_is_not_recovered(jump_runs):
     sim, runs = jump_runs
     gt = sim.sequence.gt_pose
@@ -552,7 +560,7 @@ def _check_state(state):
     np.testing.assert_allclose(np.log(np.sum(np.exp(lw))), 0.0, atol=1e-4)
 
 
-@ONLINE_STEP
+@SHARED_RUNS
 def test_weight_collapse_from_a_nan_likelihood_is_rejected(step_setup):
     seq, opts, scene, frames = step_setup
     frame = api.frame_at(frames, 1)
@@ -576,7 +584,7 @@ def test_weight_collapse_from_a_nan_likelihood_is_rejected(step_setup):
     assert err["position_mm"][0] < 2.0
 
 
-@ONLINE_STEP
+@SHARED_RUNS
 def test_weight_collapse_of_an_impossible_cloud(step_setup):
     seq, opts, scene, frames = step_setup
     # Every particle behind the cameras that saw the needle: likelihood zero for all.
@@ -589,7 +597,7 @@ def test_weight_collapse_of_an_impossible_cloud(step_setup):
     assert np.all(np.isfinite(np.asarray(info.pose_cov)))
 
 
-@ONLINE_STEP
+@SHARED_RUNS
 def test_nan_log_weights_in_the_state_are_treated_as_uniform(step_setup):
     seq, opts, scene, frames = step_setup
     state = _state_around(seq.gt_pose[0], opts)
@@ -601,7 +609,7 @@ def test_nan_log_weights_in_the_state_are_treated_as_uniform(step_setup):
     assert np.all(np.isfinite(np.asarray(info.pose)))
 
 
-@ONLINE_STEP
+@SHARED_RUNS
 def test_reinitialisation_reseeds_a_lost_cloud(step_setup):
     seq, opts, scene, frames = step_setup
     far = seq.gt_pose[0].copy()
@@ -714,7 +722,7 @@ def test_keypoint_reseed_keeps_only_particles_near_the_old_cloud(step_setup):
     np.testing.assert_array_equal(np.asarray(v.log_weight), np.asarray(u.log_weight))
 
 
-@ONLINE_STEP
+@SHARED_RUNS
 def test_reinitialisation_refuses_inexplicable_detections(step_setup):
     seq, opts, scene, frames = step_setup
     frame = api.frame_at(frames, 1)
@@ -795,7 +803,7 @@ def test_long_offline_run_keeps_unit_quaternions_and_flat_memory():
     assert rows[-1]["rss_mib"] - rows[0]["rss_mib"] < 64.0
 
 
-@ONLINE_STEP
+@SHARED_RUNS
 def test_online_tracker_matches_offline_and_keeps_unit_quaternions():
     sim = _sim(None, seed=8)
     seq = sim.sequence
@@ -816,6 +824,7 @@ def test_online_tracker_matches_offline_and_keeps_unit_quaternions():
 # --------------------------------------------------------------------------- determinism
 
 
+@SHARED_RUNS
 def test_track_is_bitwise_deterministic(fault_runs):
     sim, first = fault_runs["jump"]
     again = _track(sim.sequence)
@@ -836,6 +845,7 @@ def test_track_batch_is_bitwise_deterministic_and_matches_track_to_float32():
     np.testing.assert_allclose(a[1].pose, single.pose, atol=1e-4)
 
 
+@SHARED_RUNS
 def test_different_seeds_differ(fault_runs):
     sim, first = fault_runs["jump"]
     other = _track(sim.sequence, seed=1)
