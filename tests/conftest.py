@@ -15,6 +15,7 @@ step before frame 0, so ``actions[0]`` moves it onto ``gt_pose[0]``.
 
 from __future__ import annotations
 
+import contextlib
 import os
 
 # Compile for tests, not for speed: the suite is dominated by XLA:CPU compile time (each
@@ -34,6 +35,27 @@ import pytest  # noqa: E402
 from hypothesis import HealthCheck, settings  # noqa: E402
 
 from jaxneedle.contract import Sequence  # noqa: E402
+
+#: JAX's monitoring events for tracing a function and for compiling it.
+TRACE_EVENT = "/jax/core/compile/jaxpr_trace_duration"
+COMPILE_EVENT = "/jax/core/compile/backend_compile_duration"
+
+
+@contextlib.contextmanager
+def jax_events(names=(TRACE_EVENT, COMPILE_EVENT)):
+    """The list of JAX's monitoring events named in ``names`` that happen inside the
+    block: empty after it means the block traced and compiled nothing."""
+    events = []
+
+    def listen(name, seconds, **kwargs):
+        if name in names:
+            events.append(name)
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        yield events
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
 
 
 @pytest.fixture

@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import COMPILE_EVENT, jax_events
 
 import jaxneedle as jn
 from jaxneedle import api, initialise, refine
@@ -376,17 +377,8 @@ def test_eager_refine_frame_compiles_once_per_configuration():
         refine._negative_log_posterior_frame._cache_size(),
     )
     assert min(programs) >= 1  # (other tests of this worker may have added their own)
-    events = []
-
-    def listen(name, seconds, **kwargs):
-        if name == "/jax/core/compile/backend_compile_duration":
-            events.append(name)
-
-    jax.monitoring.register_event_duration_secs_listener(listen)
-    try:
+    with jax_events((COMPILE_EVENT,)) as events:
         later = [run(*c) for c in cases[1:]]
-    finally:
-        jax.monitoring.unregister_event_duration_listener(listen)
     assert events == []
     assert (
         refine._refine_frame._cache_size(),

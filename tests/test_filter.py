@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import COMPILE_EVENT, jax_events
 
 import jaxneedle as jn
 from jaxneedle import api, contract, metrics, motion, resampling
@@ -367,13 +368,6 @@ def test_tracker_online_nccs_equals_offline_track():
     np.testing.assert_allclose(np.stack([e.ess for e in online]), offline.ess, rtol=1e-5)
 
 
-#: JAX's monitoring events for tracing a function and compiling it.
-_COMPILE_EVENTS = (
-    "/jax/core/compile/jaxpr_trace_duration",
-    "/jax/core/compile/backend_compile_duration",
-)
-
-
 @pytest.mark.parametrize("start", ["init_pose", "automatic"])
 def test_tracker_warmup_leaves_nothing_to_compile(start):
     """After ``warmup`` the first updates (the start, then steps) trace and compile
@@ -383,18 +377,9 @@ def test_tracker_warmup_leaves_nothing_to_compile(start):
     tracker = jn.Tracker(seq, num_particles=128, seed=4)
     assert tracker.warmup() > 0.0
     assert tracker.state is None and tracker.frames_seen == 0
-    events = []
-
-    def listen(name, seconds, **kwargs):
-        if name in _COMPILE_EVENTS:
-            events.append(name)
-
-    jax.monitoring.register_event_duration_secs_listener(listen)
-    try:
+    with jax_events() as events:
         warm = [tracker.update(contract.frame_detections(seq, t), seq.actions[t]) for t in range(3)]
         copied = tracker.state  # the copies it hands out are compiled by warmup too
-    finally:
-        jax.monitoring.unregister_event_duration_listener(listen)
     assert events == []
     assert copied.position.shape == (128, 3)
     fresh = jn.Tracker(seq, num_particles=128, seed=4)
@@ -560,20 +545,11 @@ def test_tracker_set_noise_takes_effect_at_the_next_update_without_compiling():
         tracker.set_noise(pixel_sigma=2.0, obs_params=before.obs)
     jax.tree_util.tree_map(np.testing.assert_array_equal, tracker.noise, before)
 
-    events = []
-
-    def listen(name, seconds, **kwargs):
-        if name in _COMPILE_EVENTS:
-            events.append(name)
-
     det, act = contract.frame_detections(seq, 3), seq.actions[3]
-    jax.monitoring.register_event_duration_secs_listener(listen)
-    try:
+    with jax_events() as events:
         tracker.set_noise(pixel_sigma=[2.0, 1.5], motion_std=(3e-4, 4e-3))
         kept, kept_too = tracker.state, tracker.state  # copies: the step donates its state
         got = tracker.update(det, act)
-    finally:
-        jax.monitoring.unregister_event_duration_listener(listen)
     assert events == []
     np.testing.assert_array_equal(np.asarray(tracker.noise.obs.sigma_px), [2.0, 1.5])
     np.testing.assert_allclose(np.asarray(tracker.noise.motion_std), [3e-4] * 3 + [4e-3] * 3)
@@ -765,17 +741,8 @@ def test_frame_log_likelihood_compiles_once_per_model_and_shape():
     first = run(cases[0])
     programs = api._frame_log_likelihood._cache_size()  # the value's, on the fast path
     assert programs >= 1
-    events = []
-
-    def listen(name, seconds, **kwargs):
-        if name == "/jax/core/compile/backend_compile_duration":
-            events.append(name)
-
-    jax.monitoring.register_event_duration_secs_listener(listen)
-    try:
+    with jax_events((COMPILE_EVENT,)) as events:
         later = [run(c) for c in cases[1:]]
-    finally:
-        jax.monitoring.unregister_event_duration_listener(listen)
     assert events == [] and api._frame_log_likelihood._cache_size() == programs
     with jax.disable_jit():
         eager = [float(jn.frame_log_likelihood(p, f, scene, pixel_sigma=s)) for p, f, s in cases]
