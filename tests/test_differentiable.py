@@ -467,3 +467,27 @@ def test_learn_noise_rejects_bad_arguments():
         learn_noise(sim.sequence, init_sigma_px=-1.0)
     with pytest.raises(ValueError, match="steps"):
         learn_noise(sim.sequence, steps=0)
+
+
+def test_refinement_rejects_bad_arguments_before_tracing():
+    """A bad optimiser, step count or model is refused by the public wrappers, before
+    the compiled part is traced: the message names the argument, and nothing is traced
+    or compiled."""
+    scene = _scene64()
+    params = default_obs_params(CFG.num_cameras, 1.0, dtype=jnp.float64)
+    pose = jnp.asarray(CFG.nominal_pose)
+    frame = make_frame(np.asarray(CFG.nominal_pose), np.random.default_rng(0))
+    window = jax.tree_util.tree_map(lambda a: jnp.stack([a, a]), frame)
+    poses = jnp.stack([pose, pose])
+    with jax_events() as events:
+        with pytest.raises(ValueError, match=r"^optimizer: expected one of \('lbfgs', 'adam'\)"):
+            refine_frame(pose, frame, scene, "2pt+em", params, 5, optimizer="sgd")
+        with pytest.raises(ValueError, match=r"^steps: "):
+            refine_frame(pose, frame, scene, "2pt+em", params, -1)
+        with pytest.raises(ValueError, match=r"^optimizer: "):
+            refine_window(poses, window, scene, "2pt+em", params, optimizer="x")
+        with pytest.raises(ValueError, match=r"^steps: "):
+            refine_window(poses, window, scene, "2pt+em", params, steps=2.5)
+        with pytest.raises(ValueError, match=r"^model: expected one of .*got 'nope'"):
+            negative_log_posterior_frame(pose, frame, scene, "nope", params)
+    assert events == []
