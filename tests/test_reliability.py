@@ -37,11 +37,6 @@ T = 60
 JUMP = 20
 CHUNK = 64
 BIG_JUMP = (4e-3, 0.0, 0.0, 0.0, 0.0, 0.5)
-# One test worker runs the tests that share this module's compiled robust programs
-# (N = 200: the online step of ``_step`` below and the Tracker, about 50 s to compile;
-# the 64-frame chunk of ``_track``) and its module fixtures of filter runs, so each is
-# compiled and run once (``--dist loadgroup``, pyproject.toml).
-SHARED_RUNS = pytest.mark.xdist_group("reliability-robust-n200")
 
 FAULTS = {
     "missing": Faults(missing_frames=((15, 22), (40, 43))),
@@ -104,14 +99,12 @@ def fault_runs():
     return out
 
 
-@SHARED_RUNS
 @pytest.mark.parametrize("name", sorted(FAULTS))
 def test_faults_never_produce_nan(fault_runs, name):
     _, r = fault_runs[name]
     _assert_finite_result(r)
 
 
-@SHARED_RUNS
 def test_missing_frames_are_prediction_only_and_widen_the_covariance(fault_runs):
     sim, r = fault_runs["missing"]
     missing = np.zeros(T, bool)
@@ -131,7 +124,6 @@ def test_missing_frames_are_prediction_only_and_widen_the_covariance(fault_runs)
     assert _recovery_frames(err, 22) <= 5
 
 
-@SHARED_RUNS
 def test_outliers_are_absorbed_by_the_robust_model(fault_runs):
     sim, r = fault_runs["outliers"]
     err = pose_errors(r.pose, sim.sequence.gt_pose)
@@ -139,7 +131,6 @@ def test_outliers_are_absorbed_by_the_robust_model(fault_runs):
     assert np.median(err["rotation_deg"][10:]) < 5.0
 
 
-@SHARED_RUNS
 def test_swap_and_bias_stay_on_track(fault_runs):
     for name in ("swap", "bias"):
         sim, r = fault_runs[name]
@@ -402,47 +393,6 @@ def test_keypoint_test_matches_a_float64_reference(step_setup):
     assert checked >= 140 and min(seen.values()) >= 20, seen
 
 
-@SHARED_RUNS
-def test_keypoint_flag_in_one_robust_step(step_setup):
-    """Tail and tip moved in both cameras: flagged (and inconsistent); the tail moved in
-    one camera only (an ordinary outlier): not flagged."""
-    seq, opts, scene, frames = step_setup
-    frame = api.frame_at(frames, 1)
-    state = _state_around(seq.gt_pose[0], opts)
-    shift = jnp.asarray([12.0, -9.0], jnp.float32)  # 15 px, 15 sigma
-    _, info = _step(state, frame, scene, opts)
-    assert not int(info.status) & (pf.STATUS_KEYPOINTS_UNEXPLAINED | pf.STATUS_INCONSISTENT)
-    moved = frame._replace(tail_px=frame.tail_px + shift, tip_px=frame.tip_px - shift)
-    _, info = _step(state, moved, scene, opts)
-    assert int(info.status) & pf.STATUS_KEYPOINTS_UNEXPLAINED
-    assert int(info.status) & pf.STATUS_INCONSISTENT
-    tip_only = frame._replace(tip_px=frame.tip_px + shift)  # the tip in every camera
-    _, info = _step(state, tip_only, scene, opts)
-    assert int(info.status) & pf.STATUS_KEYPOINTS_UNEXPLAINED
-    one = frame._replace(tail_px=frame.tail_px.at[0].add(shift))
-    _, info = _step(state, one, scene, opts)
-    assert not int(info.status) & pf.STATUS_KEYPOINTS_UNEXPLAINED
-    # 2pt+em has no keypoint test (its deficit is not capped): the flag never appears.
-    assert not pf._checks_keypoints(api.make_options(2, "2pt+em", N).config)
-    cfg = api.make_options(2, "robust", N).config
-    assert pf._checks_keypoints(cfg) and pf._checks_shift(cfg)
-    assert not pf._checks_keypoints(dataclasses.replace(cfg, keypoint_check=False))
-    assert not pf._checks_shift(dataclasses.replace(cfg, shift_check=False))
-    assert not pf._checks_shift(api.make_options(2, "2pt+em", N).config)
-    off = api.make_options(2, "robust", N, keypoint_check=False).config
-    assert off == dataclasses.replace(cfg, keypoint_check=False, shift_check=False)
-    tracker = api.Tracker(seq, model="robust", num_particles=N, keypoint_check=False)
-    assert tracker._opts.config == off
-    # shift_check=False: the evidence-shift test alone is off; it needs the keypoint test.
-    shift_off = api.make_options(2, "robust", N, shift_check=False).config
-    assert shift_off == dataclasses.replace(cfg, shift_check=False)
-    assert pf._checks_keypoints(shift_off) and not pf._checks_shift(shift_off)
-    assert api.make_options(2, "robust", N, keypoint_check=False, shift_check=True).config == off
-    tracker = api.Tracker(seq, model="robust", num_particles=N, shift_check=False)
-    assert tracker._opts.config == shift_off
-
-
-@SHARED_RUNS
 def test_small_regrasp_is_recovered_and_a_tail_tip_swap_is_flagged(fault_runs):
     """The simulator's default jump (1.5 mm, 0.25 rad): the robust mixture explained the
     moved tip as an outlier and stayed about 2-3 mm and 13-20 deg off, unflagged, before
@@ -487,7 +437,6 @@ def jump_runs():
     }
 
 
-@SHARED_RUNS
 def test_jump_is_flagged_and_recovered_by_reinitialisation(jump_runs):
     sim, runs = jump_runs
     r = runs[("robust", 3)]
@@ -506,7 +455,6 @@ def test_jump_is_flagged_and_recovered_by_reinitialisation(jump_runs):
     assert np.median(err["rotation_deg"][-10:]) < 6.0
 
 
-@SHARED_RUNS
 def test_without_reinitialisation_the_jump_is_not_recovered(jump_runs):
     sim, runs = jump_runs
     gt = sim.sequence.gt_pose
@@ -545,8 +493,10 @@ def _state_around(pose, opts, std=1e-4, lost=0, seed=0):
 
 def _step(state, frame, scene, opts):
     """One step through the online Tracker's compiled program (``api._online_step``), so
-    the tests here and the online tracker test below compile the robust step once (about
-    50 s); it donates its input state, so a copy goes in.  Returns (state, Estimate)."""
+    the tests below and the online tracker test share one robust step (about 50 s to
+    compile; they sit together because xdist's ``load`` scheduler sends runs of
+    consecutive tests to a worker).  The step donates its input state, so a copy goes
+    in.  Returns (state, Estimate)."""
     state = jax.tree_util.tree_map(lambda a: a.copy(), state)
     new, packed = api._online_step(state, frame, scene, opts.params, opts.config)
     return new, api._unpack_info(packed)
@@ -560,7 +510,6 @@ def _check_state(state):
     np.testing.assert_allclose(np.log(np.sum(np.exp(lw))), 0.0, atol=1e-4)
 
 
-@SHARED_RUNS
 def test_weight_collapse_from_a_nan_likelihood_is_rejected(step_setup):
     seq, opts, scene, frames = step_setup
     frame = api.frame_at(frames, 1)
@@ -584,7 +533,6 @@ def test_weight_collapse_from_a_nan_likelihood_is_rejected(step_setup):
     assert err["position_mm"][0] < 2.0
 
 
-@SHARED_RUNS
 def test_weight_collapse_of_an_impossible_cloud(step_setup):
     seq, opts, scene, frames = step_setup
     # Every particle behind the cameras that saw the needle: likelihood zero for all.
@@ -597,7 +545,6 @@ def test_weight_collapse_of_an_impossible_cloud(step_setup):
     assert np.all(np.isfinite(np.asarray(info.pose_cov)))
 
 
-@SHARED_RUNS
 def test_nan_log_weights_in_the_state_are_treated_as_uniform(step_setup):
     seq, opts, scene, frames = step_setup
     state = _state_around(seq.gt_pose[0], opts)
@@ -609,7 +556,45 @@ def test_nan_log_weights_in_the_state_are_treated_as_uniform(step_setup):
     assert np.all(np.isfinite(np.asarray(info.pose)))
 
 
-@SHARED_RUNS
+def test_keypoint_flag_in_one_robust_step(step_setup):
+    """Tail and tip moved in both cameras: flagged (and inconsistent); the tail moved in
+    one camera only (an ordinary outlier): not flagged."""
+    seq, opts, scene, frames = step_setup
+    frame = api.frame_at(frames, 1)
+    state = _state_around(seq.gt_pose[0], opts)
+    shift = jnp.asarray([12.0, -9.0], jnp.float32)  # 15 px, 15 sigma
+    _, info = _step(state, frame, scene, opts)
+    assert not int(info.status) & (pf.STATUS_KEYPOINTS_UNEXPLAINED | pf.STATUS_INCONSISTENT)
+    moved = frame._replace(tail_px=frame.tail_px + shift, tip_px=frame.tip_px - shift)
+    _, info = _step(state, moved, scene, opts)
+    assert int(info.status) & pf.STATUS_KEYPOINTS_UNEXPLAINED
+    assert int(info.status) & pf.STATUS_INCONSISTENT
+    tip_only = frame._replace(tip_px=frame.tip_px + shift)  # the tip in every camera
+    _, info = _step(state, tip_only, scene, opts)
+    assert int(info.status) & pf.STATUS_KEYPOINTS_UNEXPLAINED
+    one = frame._replace(tail_px=frame.tail_px.at[0].add(shift))
+    _, info = _step(state, one, scene, opts)
+    assert not int(info.status) & pf.STATUS_KEYPOINTS_UNEXPLAINED
+    # 2pt+em has no keypoint test (its deficit is not capped): the flag never appears.
+    assert not pf._checks_keypoints(api.make_options(2, "2pt+em", N).config)
+    cfg = api.make_options(2, "robust", N).config
+    assert pf._checks_keypoints(cfg) and pf._checks_shift(cfg)
+    assert not pf._checks_keypoints(dataclasses.replace(cfg, keypoint_check=False))
+    assert not pf._checks_shift(dataclasses.replace(cfg, shift_check=False))
+    assert not pf._checks_shift(api.make_options(2, "2pt+em", N).config)
+    off = api.make_options(2, "robust", N, keypoint_check=False).config
+    assert off == dataclasses.replace(cfg, keypoint_check=False, shift_check=False)
+    tracker = api.Tracker(seq, model="robust", num_particles=N, keypoint_check=False)
+    assert tracker._opts.config == off
+    # shift_check=False: the evidence-shift test alone is off; it needs the keypoint test.
+    shift_off = api.make_options(2, "robust", N, shift_check=False).config
+    assert shift_off == dataclasses.replace(cfg, shift_check=False)
+    assert pf._checks_keypoints(shift_off) and not pf._checks_shift(shift_off)
+    assert api.make_options(2, "robust", N, keypoint_check=False, shift_check=True).config == off
+    tracker = api.Tracker(seq, model="robust", num_particles=N, shift_check=False)
+    assert tracker._opts.config == shift_off
+
+
 def test_reinitialisation_reseeds_a_lost_cloud(step_setup):
     seq, opts, scene, frames = step_setup
     far = seq.gt_pose[0].copy()
@@ -637,6 +622,42 @@ def test_reinitialisation_reseeds_a_lost_cloud(step_setup):
     assert int(info.status) & pf.STATUS_INCONSISTENT
     assert not int(info.status) & pf.STATUS_REINITIALISED
     assert int(new.lost_frames) == k - 1
+
+
+def test_reinitialisation_refuses_inexplicable_detections(step_setup):
+    seq, opts, scene, frames = step_setup
+    frame = api.frame_at(frames, 1)
+    rng = np.random.default_rng(0)
+    size = np.asarray(seq.image_size, np.float32)[:, None, :]
+    junk = frame._replace(
+        tail_px=jnp.asarray(rng.uniform(0, 1, (2, 2)) * size[:, 0], jnp.float32),
+        tip_px=jnp.asarray(rng.uniform(0, 1, (2, 2)) * size[:, 0], jnp.float32),
+        body_px=jnp.asarray(rng.uniform(0, 1, (2, 3, 2)) * size, jnp.float32),
+    )
+    k = opts.config.reinit_after
+    state = _state_around(seq.gt_pose[0], opts, lost=k - 1)
+    new, info = _step(state, junk, scene, opts)
+    assert int(info.status) & pf.STATUS_INCONSISTENT
+    assert not int(info.status) & pf.STATUS_REINITIALISED
+    assert int(new.lost_frames) == k
+    _check_state(new)
+
+
+def test_online_tracker_matches_offline_and_keeps_unit_quaternions():
+    sim = _sim(None, seed=8)
+    seq = sim.sequence
+    tracker = api.Tracker(seq, model="robust", num_particles=N, init_pose=seq.init_pose)
+    poses = []
+    for t in range(T):
+        det = contract.frame_detections(seq, t)
+        est = tracker.update(det, seq.actions[t])
+        assert np.all(np.isfinite(est.pose)) and np.all(np.isfinite(est.pose_cov))
+        poses.append(est.pose)
+    q = np.asarray(tracker.state.quat, np.float64)
+    assert np.max(np.abs(np.linalg.norm(q, axis=1) - 1.0)) < 1e-5
+    offline = _track(seq)
+    # Same seed, same steps: online equals offline to float32 tolerance.
+    np.testing.assert_allclose(np.stack(poses), offline.pose, atol=1e-5)
 
 
 def _keypoint_reseed(opts):
@@ -722,26 +743,6 @@ def test_keypoint_reseed_keeps_only_particles_near_the_old_cloud(step_setup):
     np.testing.assert_array_equal(np.asarray(v.log_weight), np.asarray(u.log_weight))
 
 
-@SHARED_RUNS
-def test_reinitialisation_refuses_inexplicable_detections(step_setup):
-    seq, opts, scene, frames = step_setup
-    frame = api.frame_at(frames, 1)
-    rng = np.random.default_rng(0)
-    size = np.asarray(seq.image_size, np.float32)[:, None, :]
-    junk = frame._replace(
-        tail_px=jnp.asarray(rng.uniform(0, 1, (2, 2)) * size[:, 0], jnp.float32),
-        tip_px=jnp.asarray(rng.uniform(0, 1, (2, 2)) * size[:, 0], jnp.float32),
-        body_px=jnp.asarray(rng.uniform(0, 1, (2, 3, 2)) * size, jnp.float32),
-    )
-    k = opts.config.reinit_after
-    state = _state_around(seq.gt_pose[0], opts, lost=k - 1)
-    new, info = _step(state, junk, scene, opts)
-    assert int(info.status) & pf.STATUS_INCONSISTENT
-    assert not int(info.status) & pf.STATUS_REINITIALISED
-    assert int(new.lost_frames) == k
-    _check_state(new)
-
-
 def test_handled_inputs_run_through_the_filter():
     """NaN / inf pixels and huge finite ones (beyond ``contract.MAX_PIXEL_MAGNITUDE``:
     all invalid after validation) go through the real filter without NaN out."""
@@ -803,28 +804,9 @@ def test_long_offline_run_keeps_unit_quaternions_and_flat_memory():
     assert rows[-1]["rss_mib"] - rows[0]["rss_mib"] < 64.0
 
 
-@SHARED_RUNS
-def test_online_tracker_matches_offline_and_keeps_unit_quaternions():
-    sim = _sim(None, seed=8)
-    seq = sim.sequence
-    tracker = api.Tracker(seq, model="robust", num_particles=N, init_pose=seq.init_pose)
-    poses = []
-    for t in range(T):
-        det = contract.frame_detections(seq, t)
-        est = tracker.update(det, seq.actions[t])
-        assert np.all(np.isfinite(est.pose)) and np.all(np.isfinite(est.pose_cov))
-        poses.append(est.pose)
-    q = np.asarray(tracker.state.quat, np.float64)
-    assert np.max(np.abs(np.linalg.norm(q, axis=1) - 1.0)) < 1e-5
-    offline = _track(seq)
-    # Same seed, same steps: online equals offline to float32 tolerance.
-    np.testing.assert_allclose(np.stack(poses), offline.pose, atol=1e-5)
-
-
 # --------------------------------------------------------------------------- determinism
 
 
-@SHARED_RUNS
 def test_track_is_bitwise_deterministic(fault_runs):
     sim, first = fault_runs["jump"]
     again = _track(sim.sequence)
@@ -845,7 +827,6 @@ def test_track_batch_is_bitwise_deterministic_and_matches_track_to_float32():
     np.testing.assert_allclose(a[1].pose, single.pose, atol=1e-4)
 
 
-@SHARED_RUNS
 def test_different_seeds_differ(fault_runs):
     sim, first = fault_runs["jump"]
     other = _track(sim.sequence, seed=1)

@@ -118,17 +118,11 @@ def _run_script(script: str, num_devices: int) -> dict:
     return json.loads(line[len("RESULT ") :])
 
 
-# The tests that read the subprocess's results run on one test worker, so the
-# subprocess (about two minutes) runs once (``--dist loadgroup``, pyproject.toml).
-FOUR_DEVICES = pytest.mark.xdist_group("four-devices-subprocess")
-
-
 @pytest.fixture(scope="module")
 def four_devices() -> dict:
     return _run_script(_SCRIPT, 4)
 
 
-@FOUR_DEVICES
 def test_batch_is_padded_and_spread_over_four_devices(four_devices):
     # 3 elements -> padded to 4 (copy of the last), one per device; keys sharded too.
     assert four_devices["layout"] == [(f"TFRT_CPU_{i}", 1) for i in range(4)] or (
@@ -139,7 +133,6 @@ def test_batch_is_padded_and_spread_over_four_devices(four_devices):
     assert four_devices["x"] == [0.0, 1.0, 2.0, 2.0]
 
 
-@FOUR_DEVICES
 def test_sharded_results_equal_the_single_device_run(four_devices):
     assert four_devices["lengths"] == [10, 7, 10, 9, 6]
     # pose_cov: 1.0e-8 seen once N = 64 anneals (ANNEAL_MIN_ESS): float32 round-off of
@@ -153,7 +146,6 @@ def test_sharded_results_equal_the_single_device_run(four_devices):
     assert four_devices["status"]["bitwise"]
 
 
-@FOUR_DEVICES
 def test_sharded_reinitialisation_is_per_device(four_devices):
     # Each device decides on its own slice whether to re-seed (no all-reduce): the
     # regrasped sequence is re-seeded on the same frame as on one device, the others
