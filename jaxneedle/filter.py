@@ -102,7 +102,8 @@ class FilterConfig:
     #: log-evidence lies more than this many nats per observation below the zero-residual
     #: reference (``evidence_deficit``).  Clean runs stay near 1-2 nats per observation;
     #: a lost track (or a detector fault) goes far above.  The point, body and ellipse
-    #: terms have a reference: models with a pose or nccs term never flag.
+    #: terms have a reference: models with a pose or nccs term never flag
+    #: (``has_reference``).
     inconsistency_nats: float = 8.0
     #: Track-loss detection for outlier-robust models (``model.robust``): also flag a
     #: frame (``STATUS_KEYPOINTS_UNEXPLAINED`` and ``STATUS_INCONSISTENT``) when the
@@ -328,8 +329,13 @@ def jitter_covariance(cov: Array, bandwidth: float) -> Array:
 
 
 def has_reference(model: presets.ObservationModel) -> bool:
-    """Whether ``reference_log_likelihood`` covers every term of ``model`` (point, body
-    and ellipse terms; the pose and nccs terms have no zero-residual peak)."""
+    """Whether ``model`` runs the track-loss test: ``reference_log_likelihood`` covers
+    its point, body and ellipse terms.  The nccs term has no zero-residual peak (an NCC
+    of 1 is not what a noisy detection image gives).  The pose term has one, but its
+    deficit does not tell a lost track from a clean frame: the single-frame
+    reconstruction takes the wrong circle pose often enough that 23 % of clean frames
+    lie more than 100 nats below it, and the least deficit of a tail/tip-swapped frame
+    was 124 (README, Reliability)."""
     return not (model.pose or model.nccs)
 
 
