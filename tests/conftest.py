@@ -17,16 +17,55 @@ from __future__ import annotations
 
 import contextlib
 import os
+import subprocess
+import sys
 
-# Compile for tests, not for speed: the suite is dominated by XLA:CPU compile time (each
-# test builds its own filter configuration), and on a 2-core machine with two test
-# workers splitting one module's code generation over threads and LLVM's expensive
-# passes cost more than they save.  The flags change how the machine code is generated
-# (one codegen thread, fewer LLVM passes), not the HLO XLA builds; set XLA_FLAGS to
-# override them.
-os.environ.setdefault(
-    "XLA_FLAGS", "--xla_cpu_parallel_codegen_split_count=1 --xla_llvm_disable_expensive_passes=true"
+#: Compile for tests, not for speed: the suite is dominated by XLA:CPU compile time (each
+#: test builds its own filter configuration).  On a 2-core machine with two test workers,
+#: splitting one module's code generation over threads, LLVM's optimisation passes and
+#: XLA's newer fusion emitters cost more compile time than the faster machine code saves
+#: in these small runs.  The flags change how the machine code is generated (one codegen
+#: thread, LLVM at -O0 without its expensive passes, the older fusion emitters), not the
+#: HLO XLA builds; ``tests/test_codegen.py`` checks, in a subprocess with XLA's default
+#: code generation (what users run), that the observation models give the same
+#: log-likelihoods and a short track its accuracy.  The last two flags halve the suite's
+#: time (README, Quickstart, has the runs).  Set XLA_FLAGS to override them
+#: (``XLA_FLAGS=`` for XLA's defaults).
+TEST_XLA_FLAGS = (
+    "--xla_cpu_parallel_codegen_split_count=1",
+    "--xla_llvm_disable_expensive_passes=true",
+    "--xla_backend_optimization_level=0",
+    "--xla_cpu_use_fusion_emitters=false",
 )
+
+
+def _set_test_xla_flags() -> None:
+    """``TEST_XLA_FLAGS`` unless XLA_FLAGS is set, if this jaxlib knows them.
+
+    XLA aborts the process on a flag it does not know, and jax is not pinned: a jaxlib
+    that dropped one of these flags would fail every test.  So a subprocess tries them
+    first (about 1.5 s, once: the xdist workers inherit the controller's environment),
+    and the suite falls back to XLA's defaults, with a note on stderr, when it fails."""
+    if "XLA_FLAGS" in os.environ:
+        return
+    flags = " ".join(TEST_XLA_FLAGS)
+    env = dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu")
+    try:
+        probe = subprocess.run(
+            [sys.executable, "-c", "import jax; jax.devices()"],
+            env=env,
+            capture_output=True,
+            timeout=300,
+        )
+        known = probe.returncode == 0
+    except (OSError, subprocess.SubprocessError):
+        known = False
+    if not known:
+        print(f"conftest: this jaxlib refused XLA_FLAGS={flags!r}; XLA's defaults", file=sys.stderr)
+    os.environ["XLA_FLAGS"] = flags if known else ""
+
+
+_set_test_xla_flags()
 
 import cv2  # noqa: E402
 import jax  # noqa: E402

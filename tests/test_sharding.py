@@ -98,7 +98,10 @@ _SCRIPT = textwrap.dedent(
 
 def _run_script(script: str, num_devices: int) -> dict:
     env = dict(os.environ)
-    env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={num_devices}"
+    # The suite's compile flags (tests/conftest.py) and the device count.
+    flags = env.get("XLA_FLAGS", "").split()
+    flags.append(f"--xla_force_host_platform_device_count={num_devices}")
+    env["XLA_FLAGS"] = " ".join(flags)
     env["JAX_PLATFORMS"] = "cpu"
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
     try:
