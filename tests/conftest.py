@@ -28,7 +28,8 @@ import sys
 #: thread, LLVM at -O0 without its expensive passes, the older fusion emitters), not the
 #: HLO XLA builds; ``tests/test_codegen.py`` checks, in a subprocess with XLA's default
 #: code generation (what users run), that the observation models give the same
-#: log-likelihoods and a short track its accuracy.  The last two flags halve the suite's
+#: log-likelihoods and a short track its accuracy (the four-device subprocess of
+#: ``tests/test_sharding.py`` runs under the defaults too).  The last two flags halve the suite's
 #: time (README, Quickstart, has the runs).  Set XLA_FLAGS to override them
 #: (``XLA_FLAGS=`` for XLA's defaults).
 TEST_XLA_FLAGS = (

@@ -98,10 +98,12 @@ _SCRIPT = textwrap.dedent(
 
 def _run_script(script: str, num_devices: int) -> dict:
     env = dict(os.environ)
-    # The suite's compile flags (tests/conftest.py) and the device count.
-    flags = env.get("XLA_FLAGS", "").split()
-    flags.append(f"--xla_force_host_platform_device_count={num_devices}")
-    env["XLA_FLAGS"] = " ".join(flags)
+    # XLA's default code generation, not the suite's faster-compiling flags
+    # (tests/conftest.py): with those, the re-seed frame's pose on four devices and on
+    # one differed by 0.017 (m or rad) instead of a few 1e-5 (the batched solves round differently
+    # in slices of 2 and in a batch of 5, and 64 particles amplify it; the tolerances
+    # below were measured under the defaults).
+    env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={num_devices}"
     env["JAX_PLATFORMS"] = "cpu"
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
     try:
