@@ -26,11 +26,11 @@ import sys
 #: XLA's newer fusion emitters cost more compile time than the faster machine code saves
 #: in these small runs.  The flags change how the machine code is generated (one codegen
 #: thread, LLVM at -O0 without its expensive passes, the older fusion emitters), not the
-#: HLO XLA builds; ``tests/test_codegen.py`` checks, in a subprocess with XLA's default
-#: code generation (what users run), that the observation models give the same
-#: log-likelihoods and a short track its accuracy (the four-device subprocess of
-#: ``tests/test_sharding.py`` runs under the defaults too).  The last two flags halve the suite's
-#: time (README, Quickstart, has the runs).  Set XLA_FLAGS to override them
+#: HLO XLA builds.  ``tests/test_codegen.py`` checks, in a subprocess under XLA's default
+#: code generation (what users run), that every preset gives the same log-likelihoods
+#: and a short track its accuracy; the four-device subprocess of
+#: ``tests/test_sharding.py`` runs under the defaults too.  The last two flags halve the
+#: suite's time (README, Quickstart, has the runs).  Set XLA_FLAGS to choose others
 #: (``XLA_FLAGS=`` for XLA's defaults).
 TEST_XLA_FLAGS = (
     "--xla_cpu_parallel_codegen_split_count=1",

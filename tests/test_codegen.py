@@ -115,9 +115,11 @@ def test_default_codegen_gives_the_suites_numbers(tmp_path):
     # The tracks: each accurate, and equal on frame 0 (the same particles, weighed by
     # the same likelihoods).  Later frames part: a last-digit difference in a weight
     # moves a resampling boundary, and the clouds differ from then on (measured: 1e-5 mm
-    # apart at frame 0, 0.4 mm at frame 10, both within 0.5 mm / 2 deg of the truth).
-    for pose in (track_pose(seq), default["pose"]):
+    # apart at frame 0, 0.4 mm at frame 10; the suite's track within 0.4 mm / 2.6 deg
+    # of the truth from frame 3 on).
+    ours_pose = track_pose(seq)
+    for pose in (ours_pose, default["pose"]):
         err = metrics.pose_errors(pose.astype(np.float64), seq.gt_pose)
         assert np.max(err["position_mm"][3:]) < 1.5 and np.max(err["rotation_deg"][3:]) < 5.0, err
-    gap = metrics.pose_errors(track_pose(seq)[:1].astype(np.float64), default["pose"][:1])
+    gap = metrics.pose_errors(ours_pose[:1].astype(np.float64), default["pose"][:1])
     assert gap["position_mm"][0] < 1e-3 and gap["rotation_deg"][0] < 1e-3, gap

@@ -99,10 +99,10 @@ _SCRIPT = textwrap.dedent(
 def _run_script(script: str, num_devices: int) -> dict:
     env = dict(os.environ)
     # XLA's default code generation, not the suite's faster-compiling flags
-    # (tests/conftest.py): with those, the re-seed frame's pose on four devices and on
-    # one differed by 0.017 (m or rad) instead of a few 1e-5 (the batched solves round differently
-    # in slices of 2 and in a batch of 5, and 64 particles amplify it; the tolerances
-    # below were measured under the defaults).
+    # (tests/conftest.py).  With those, the re-seed frame's pose on four devices parted
+    # from one device's by 0.017 (m or rad) instead of a few 1e-5: the batched solves
+    # round differently in slices of 2 and in a batch of 5, and 64 particles amplify
+    # it.  The tolerances below were measured under the defaults.
     env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={num_devices}"
     env["JAX_PLATFORMS"] = "cpu"
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
